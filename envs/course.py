@@ -1,0 +1,207 @@
+"""Gate courses: drawing a fresh course per reset, Track Alpha, and the exact gate geometry.
+
+A gate is a square aperture of side `size` in its local y-z plane; its local +x axis (yaw about
+world z) is the direction of travel, so the approach side is local x < 0. Passage and crashes are
+decided geometrically in the gate's frame, never by MJX contacts.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from icarus_jax.envs.drone import FLOOR_CLEARANCE_M, GATE_DEPTH_M, GATE_FRAME_WIDTH_M, MAX_GATES
+from icarus_jax.envs.stages import Layout, StageTable
+
+MIN_GATE_Z_M = 0.5  # the seed clamps noisy gate centres above this
+BOUNDS_MARGIN_M = 6.0  # how far beyond the course's box the drone may stray
+CEILING_MARGIN_M = 6.0
+PARKED_Z_M = -10.0  # unused gate slots are parked under the floor
+
+# Track Alpha: the fixed evaluation course of the seed's harness.
+TRACK_ALPHA_N_GATES = 10
+TRACK_ALPHA_RADIUS_M = 8.0
+TRACK_ALPHA_HEIGHT_M = 2.5
+TRACK_ALPHA_GATE_SIZE_M = 1.2
+
+
+@struct.dataclass
+class Course:
+    """One course padded to MAX_GATES gates; slots >= n_gates are unused and parked."""
+
+    pos: jax.Array  # (MAX_GATES, 3) gate centres, world frame, m
+    yaw: jax.Array  # (MAX_GATES,) direction of travel through each gate, rad
+    size: jax.Array  # (MAX_GATES,) aperture side, m
+    n_gates: jax.Array  # () int32
+    start_pos: jax.Array  # (3,) drone start, m
+    start_yaw: jax.Array  # () drone start heading, rad
+    bounds_lo: jax.Array  # (3,) the drone must stay inside [lo, hi]
+    bounds_hi: jax.Array  # (3,)
+
+    @property
+    def mask(self) -> jax.Array:
+        """(MAX_GATES,) True for the gates that are part of the course."""
+        return jnp.arange(MAX_GATES) < self.n_gates
+
+
+def _finish(pos, yaw, size, n_gates, start_pos, start_yaw) -> Course:
+    mask = jnp.arange(MAX_GATES) < n_gates
+    pos = jnp.where(mask[:, None], pos, jnp.array([0.0, 0.0, PARKED_Z_M]))
+    big = 1e6
+    lo = jnp.minimum(jnp.min(jnp.where(mask[:, None], pos, big), 0), start_pos)
+    hi = jnp.maximum(jnp.max(jnp.where(mask[:, None], pos, -big), 0), start_pos)
+    lo = lo - BOUNDS_MARGIN_M
+    hi = hi + jnp.array([BOUNDS_MARGIN_M, BOUNDS_MARGIN_M, CEILING_MARGIN_M])
+    return Course(pos=pos, yaw=yaw, size=size, n_gates=jnp.asarray(n_gates, jnp.int32),
+                  start_pos=start_pos, start_yaw=jnp.asarray(start_yaw, jnp.float32),
+                  bounds_lo=lo, bounds_hi=hi)
+
+
+def _circle(n_gates, radius, height):
+    """Gates evenly spaced counter-clockwise on a circle about the origin, each facing along it.
+
+    The start sits on the circle half a gate gap before gate 0, heading along the circle.
+    """
+    i = jnp.arange(MAX_GATES)
+    theta = 2 * jnp.pi * i / n_gates
+    pos = jnp.stack([radius * jnp.cos(theta), radius * jnp.sin(theta), jnp.full(MAX_GATES, height)], -1)
+    yaw = theta + jnp.pi / 2
+    a0 = -jnp.pi / n_gates
+    start = jnp.array([radius * jnp.cos(a0), radius * jnp.sin(a0), height])
+    return pos, yaw, start, a0 + jnp.pi / 2
+
+
+def track_alpha() -> Course:
+    """Track Alpha: 10 gates on a circle of radius 8 m at 2.5 m, aperture 1.2 m. Fixed."""
+    pos, yaw, start, start_yaw = _circle(TRACK_ALPHA_N_GATES, TRACK_ALPHA_RADIUS_M, TRACK_ALPHA_HEIGHT_M)
+    size = jnp.full(MAX_GATES, TRACK_ALPHA_GATE_SIZE_M)
+    return _finish(pos, yaw, size, TRACK_ALPHA_N_GATES, start, start_yaw)
+
+
+def build_gates(stage: StageTable, key: jax.Array) -> Course:
+    """Draw a fresh course for one stage row (`StageTable.at(i)`), with the seed's IID noise.
+
+    Every layout is computed and the stage's is selected, so the layout is data, not a branch.
+    """
+    k_turn, k_noise, k_yaw, k_size, k_start, k_head = jax.random.split(key, 6)
+    i = jnp.arange(MAX_GATES, dtype=jnp.float32)
+    n = stage.n_gates
+    zeros = jnp.zeros(MAX_GATES)
+    height = jnp.full(MAX_GATES, stage.height)
+    # straight: along +x; slalom: alternating y offsets; both face +x.
+    straight = jnp.stack([stage.spacing * (i + 1), zeros, height], -1)
+    slalom = straight.at[:, 1].set(stage.lateral * jnp.where(i % 2 == 0, 1.0, -1.0))
+    # random: a walk of `spacing` steps turning up to `lateral` degrees per gate.
+    max_turn = stage.lateral * jnp.pi / 180
+    turns = jax.random.uniform(k_turn, (MAX_GATES,), minval=-max_turn, maxval=max_turn)
+    heading = jnp.cumsum(turns.at[0].set(turns[0] * 0.5))
+    steps = stage.spacing * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)
+    walk = jnp.cumsum(steps, 0) + jnp.array([0.0, 0.0, 1.0]) * stage.height
+    # circle: Track Alpha's family, radius chosen so neighbouring gates are `spacing` apart.
+    radius = stage.spacing / (2 * jnp.sin(jnp.pi / n))
+    c_pos, c_yaw, c_start, c_start_yaw = _circle(n, radius, stage.height)
+
+    layout = stage.layout
+    pos = jnp.select(
+        [layout == Layout.STRAIGHT, layout == Layout.SLALOM, layout == Layout.RANDOM],
+        [straight, slalom, walk], c_pos)
+    yaw = jnp.select([layout == Layout.RANDOM, layout == Layout.CIRCLE], [heading, c_yaw], zeros)
+    is_circle = layout == Layout.CIRCLE
+    start_pos = jnp.where(is_circle, c_start, jnp.array([0.0, 0.0, 1.0]) * stage.height)
+
+    noise = jax.random.uniform(k_noise, (MAX_GATES, 3), minval=-1.0, maxval=1.0)
+    pos = pos + noise * jnp.stack([stage.pos_noise_xy, stage.pos_noise_xy, stage.pos_noise_z])
+    pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], MIN_GATE_Z_M))
+    yaw = yaw + jax.random.uniform(k_yaw, (MAX_GATES,), minval=-1.0, maxval=1.0) * stage.yaw_noise_rad
+    size = stage.gate_size + jax.random.uniform(k_size, (MAX_GATES,), minval=-1.0, maxval=1.0) * stage.size_noise
+
+    start_pos = start_pos + jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0) * stage.start_noise_m
+    start_pos = start_pos.at[2].set(jnp.maximum(start_pos[2], MIN_GATE_Z_M))
+    to_first = pos[0] - start_pos
+    start_yaw = jnp.arctan2(to_first[1], to_first[0])
+    start_yaw = start_yaw + jax.random.uniform(k_head, (), minval=-1.0, maxval=1.0) * stage.heading_noise_rad
+    del c_start_yaw  # the circle's start heading is the direction to gate 0 up to its curvature
+    return _finish(pos, yaw, size, n, start_pos, start_yaw)
+
+
+def to_gate_frame(point: jax.Array, gate_pos: jax.Array, gate_yaw: jax.Array) -> jax.Array:
+    """A world point (3,) in a gate's local frame: x along the direction of travel."""
+    rel = point - gate_pos
+    c, s = jnp.cos(gate_yaw), jnp.sin(gate_yaw)
+    return jnp.stack([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2]])
+
+
+def vector_to_gate_frame(vec: jax.Array, gate_yaw: jax.Array) -> jax.Array:
+    """A world vector (3,) in a gate's local axes."""
+    c, s = jnp.cos(gate_yaw), jnp.sin(gate_yaw)
+    return jnp.stack([c * vec[0] + s * vec[1], -s * vec[0] + c * vec[1], vec[2]])
+
+
+@struct.dataclass
+class Crossing:
+    """What one straight segment p0 -> p1 did at one gate."""
+
+    passed: jax.Array  # () bool: crossed the plane forward, inside the aperture less the radius
+    frame_hit: jax.Array  # () bool: crossed the plane (either way) on the frame
+    wrong_way: jax.Array  # () bool: crossed the plane backwards through the aperture
+
+
+def gate_crossing(p0: jax.Array, p1: jax.Array, gate_pos: jax.Array, gate_yaw: jax.Array,
+                  gate_size: jax.Array, radius_m: float) -> Crossing:
+    """Classify a segment against one gate, interpolating the plane-crossing point."""
+    l0 = to_gate_frame(p0, gate_pos, gate_yaw)
+    l1 = to_gate_frame(p1, gate_pos, gate_yaw)
+    forward = (l0[0] < 0.0) & (l1[0] >= 0.0)
+    backward = (l0[0] >= 0.0) & (l1[0] < 0.0)
+    denom = jnp.where(l1[0] == l0[0], 1.0, l1[0] - l0[0])
+    t = jnp.clip(-l0[0] / denom, 0.0, 1.0)
+    hit = l0 + t * (l1 - l0)
+    half = gate_size / 2.0
+    reach = jnp.maximum(jnp.abs(hit[1]), jnp.abs(hit[2]))  # square aperture: Chebyshev norm
+    inside = reach <= half - radius_m
+    on_frame = (~inside) & (reach <= half + GATE_FRAME_WIDTH_M + radius_m)
+    crossed = forward | backward
+    return Crossing(passed=forward & inside, frame_hit=crossed & on_frame, wrong_way=backward & inside)
+
+
+def frame_distance(point: jax.Array, gate_pos: jax.Array, gate_yaw: jax.Array,
+                   gate_size: jax.Array) -> jax.Array:
+    """Distance (m) from a point to the solid gate frame (a square ring of bars), 0 inside it."""
+    local = to_gate_frame(point, gate_pos, gate_yaw)
+    half = gate_size / 2.0
+    outer = half + GATE_FRAME_WIDTH_M
+    ay, az = jnp.abs(local[1]), jnp.abs(local[2])
+    reach = jnp.maximum(ay, az)
+    # in the y-z plane: inside the hole -> distance to the inner edge; beyond -> to the outer square.
+    d_hole = jnp.maximum(half - reach, 0.0)
+    d_out = jnp.sqrt(jnp.maximum(ay - outer, 0.0) ** 2 + jnp.maximum(az - outer, 0.0) ** 2)
+    d_yz = jnp.where(reach < half, d_hole, d_out)
+    d_x = jnp.maximum(jnp.abs(local[0]) - GATE_DEPTH_M / 2.0, 0.0)
+    return jnp.sqrt(d_x**2 + d_yz**2)
+
+
+@struct.dataclass
+class GateEvents:
+    """Outcome of one control step's motion against the whole course."""
+
+    passed_next: jax.Array  # () bool: the next gate was passed, in order
+    crashed_frame: jax.Array  # () bool: any active gate's frame was hit
+    crashed_floor: jax.Array  # () bool
+    out_of_bounds: jax.Array  # () bool
+
+
+def course_events(course: Course, next_gate: jax.Array, p0: jax.Array, p1: jax.Array,
+                  radius_m: float) -> GateEvents:
+    """Gate passage (in order only) and crashes for the segment p0 -> p1 of one control step."""
+    crossings = jax.vmap(gate_crossing, in_axes=(None, None, 0, 0, 0, None))(
+        p0, p1, course.pos, course.yaw, course.size, radius_m)
+    dist = jax.vmap(frame_distance, in_axes=(None, 0, 0, 0))(p1, course.pos, course.yaw, course.size)
+    active = course.mask
+    is_next = jnp.arange(MAX_GATES) == next_gate
+    passed_next = jnp.any(crossings.passed & is_next & active)
+    crashed_frame = jnp.any(active & (crossings.frame_hit | (dist < radius_m)))
+    crashed_floor = p1[2] < FLOOR_CLEARANCE_M
+    out = jnp.any(p1 < course.bounds_lo) | jnp.any(p1 > course.bounds_hi)
+    return GateEvents(passed_next=passed_next, crashed_frame=crashed_frame,
+                      crashed_floor=crashed_floor, out_of_bounds=out)

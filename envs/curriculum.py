@@ -1,0 +1,107 @@
+"""The 3 -> 5 -> 10 gate curriculum and the speed scheduler, as state carried through the scan.
+
+`init_curriculum` / `update_curriculum` are a pure pair (optax style). The rolling window is a
+ring buffer of the last `promotion_window` episode outcomes of the current stage; any number of
+envs may finish in one step (only the last `window` of them, in env order, can stay).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from icarus_jax.envs.rewards import ScheduledParams
+from icarus_jax.envs.stages import StageTable
+
+# The scheduler starts moving once the window's success rate passes this: with the seed's
+# stage-1 numbers, 40% success gives (0.4 - 0.1) / (0.8 - 0.1) = 0.43 of the way to target.
+SCHEDULER_START_RATE = 0.1
+
+
+@struct.dataclass
+class CurriculumState:
+    stage: jax.Array  # () int32 current stage
+    window: jax.Array  # (max_window,) float32 outcomes (1 success, 0 failure) of the current stage
+    window_pos: jax.Array  # () int32 next write slot
+    window_count: jax.Array  # () int32 outcomes written in this stage (not capped)
+    episodes_total: jax.Array  # () int32
+    successes_total: jax.Array  # () int32
+    episodes_in_stage: jax.Array  # () int32
+    promotions: jax.Array  # () int32
+    speed_progress: jax.Array  # () float32 in [0, 1]: where the scheduler stands in this stage
+
+
+def init_curriculum(table: StageTable, start_stage: int = 0) -> CurriculumState:
+    """A curriculum at `start_stage` with an empty window sized for the largest stage window."""
+    max_window = int(jnp.max(table.promotion_window))
+    zero = jnp.zeros((), jnp.int32)
+    return CurriculumState(
+        stage=jnp.asarray(start_stage, jnp.int32), window=jnp.zeros((max_window,), jnp.float32),
+        window_pos=zero, window_count=zero, episodes_total=zero, successes_total=zero,
+        episodes_in_stage=zero, promotions=zero, speed_progress=jnp.zeros((), jnp.float32))
+
+
+def window_size(state: CurriculumState, table: StageTable) -> jax.Array:
+    return table.promotion_window[state.stage]
+
+
+def success_rate(state: CurriculumState, table: StageTable) -> jax.Array:
+    """Success rate over the filled part of the window (0 when empty)."""
+    w = window_size(state, table)
+    filled = jnp.minimum(state.window_count, w)
+    used = jnp.arange(state.window.shape[0]) < filled
+    return jnp.sum(jnp.where(used, state.window, 0.0)) / jnp.maximum(filled, 1)
+
+
+def scheduler_progress(rate: jax.Array, threshold: jax.Array) -> jax.Array:
+    """Fraction of the way from entry to target reward parameters at a given success rate."""
+    return jnp.clip((rate - SCHEDULER_START_RATE) / (threshold - SCHEDULER_START_RATE), 0.0, 1.0)
+
+
+def scheduled_params(table: StageTable, stage: jax.Array, progress: jax.Array) -> ScheduledParams:
+    """Reward parameters of `stage` at scheduler `progress`: lerp(entry, target, progress)."""
+    row = table.at(stage)
+
+    def lerp(a, b):
+        return a + (b - a) * progress
+
+    speed_frac = lerp(row.speed_entry_fraction, 1.0)
+    return ScheduledParams(
+        gate_time_budget=lerp(row.gate_time_budget_entry, row.gate_time_budget_target),
+        w_vel_align=lerp(row.w_vel_align_entry, row.w_vel_align_target),
+        w_forward_speed=row.w_forward_speed * speed_frac,
+        target_speed=row.target_speed,
+        w_lateral_drift=row.w_lateral_drift * speed_frac,
+        min_forward_speed=row.min_forward_speed,
+    )
+
+
+def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array,
+                      success: jax.Array) -> CurriculumState:
+    """Record the outcomes of the envs that finished this step (`done`, `success`: (B,) bool),
+    then promote if the full window reaches the stage's threshold. On promotion the window and
+    the speed scheduler start over."""
+    w = window_size(state, table)
+    done = done.astype(bool)
+    k = jnp.sum(done.astype(jnp.int32))
+    rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # order of each finisher among this step's
+    keep = done & (rank >= k - w)  # only the last w finishers fit in the window
+    slot = jnp.where(keep, (state.window_pos + rank) % w, state.window.shape[0])  # OOB = dropped
+    window = state.window.at[slot].set(success.astype(jnp.float32), mode="drop")
+    n_success = jnp.sum((done & success.astype(bool)).astype(jnp.int32))
+    state = state.replace(
+        window=window, window_pos=(state.window_pos + k) % w, window_count=state.window_count + k,
+        episodes_total=state.episodes_total + k, successes_total=state.successes_total + n_success,
+        episodes_in_stage=state.episodes_in_stage + k)
+    rate = success_rate(state, table)
+    threshold = table.promotion_threshold[state.stage]
+    last = table.n_stages - 1
+    promote = (state.window_count >= w) & (rate >= threshold) & (state.stage < last)
+    zero = jnp.zeros((), jnp.int32)
+    promoted = state.replace(
+        stage=state.stage + 1, window=jnp.zeros_like(state.window), window_pos=zero,
+        window_count=zero, episodes_in_stage=zero, promotions=state.promotions + 1,
+        speed_progress=jnp.zeros((), jnp.float32))
+    stayed = state.replace(speed_progress=scheduler_progress(rate, threshold))
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(promote, a, b), promoted, stayed)

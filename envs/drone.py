@@ -1,0 +1,284 @@
+"""The racing quadrotor: every physical constant, the MJCF model, and one control step of physics.
+
+The drone is one MuJoCo free body stepped by MJX with contacts and constraints off. Four motor
+actuators on rotor sites carry thrust and rotor yaw torque; drag, wind and the mass randomization
+act through `xfrc_applied`. Motor lag and the body-rate controller run in JAX at physics rate.
+Gates are mocap bodies in the same model so that each env's course lives in its `mjx.Data`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+MAX_GATES = 10
+GRAVITY_MPS2 = 9.81
+
+
+class ActionMode(str, enum.Enum):
+    """How the four action values in [-1, 1] drive the drone (chosen when the env is built)."""
+
+    CTBR = "ctbr"  # collective thrust + body rates (roll, pitch, yaw), tracked by a rate controller
+    MOTORS = "motors"  # direct normalized motor thrust commands
+
+
+@dataclasses.dataclass(frozen=True)
+class DroneParams:
+    """Every physical constant of the drone and its simulation, in SI units.
+
+    A 5-inch racing quad: 0.8 kg, thrust-to-weight 4, X layout with 0.12 m arms.
+    """
+
+    mass_kg: float = 0.8
+    inertia_kgm2: tuple[float, float, float] = (3.0e-3, 3.0e-3, 5.5e-3)
+    arm_length_m: float = 0.12  # centre to rotor
+    thrust_to_weight: float = 4.0
+    motor_tau_s: float = 0.03  # first-order motor lag time constant
+    yaw_torque_per_thrust_m: float = 0.016  # rotor reaction torque = this * thrust
+    drag_linear_nspm: float = 0.05  # N per (m/s) of air-relative speed, per axis
+    drag_quadratic_ns2pm2: float = 0.01  # N per (m/s)^2, along the air-relative velocity
+    radius_m: float = 0.12  # collision sphere used by the geometric gate and frame checks
+    # control
+    physics_dt_s: float = 0.005  # 200 Hz physics and inner rate loop
+    substeps: int = 4  # physics steps per control step: 50 Hz control
+    max_rate_rp_radps: float = 8.0  # roll/pitch rate at action +-1
+    max_rate_yaw_radps: float = 3.0
+    rate_gain_rp_per_s: float = 20.0  # proportional rate-loop bandwidth
+    rate_gain_yaw_per_s: float = 8.0
+
+    @property
+    def control_dt_s(self) -> float:
+        return self.physics_dt_s * self.substeps
+
+    @property
+    def max_motor_thrust_n(self) -> float:
+        return self.thrust_to_weight * self.mass_kg * GRAVITY_MPS2 / 4.0
+
+    @property
+    def hover_motor_thrust_n(self) -> float:
+        return self.mass_kg * GRAVITY_MPS2 / 4.0
+
+    @property
+    def max_accel_mps2(self) -> float:
+        """Largest horizontal acceleration holding altitude: g * sqrt(TW^2 - 1)."""
+        return GRAVITY_MPS2 * float(np.sqrt(self.thrust_to_weight**2 - 1.0))
+
+    def rotor_layout(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rotor positions (4, 2) in the body x-y plane and their yaw-torque signs (4,).
+
+        Order: front-left, back-left, back-right, front-right; diagonal pairs spin alike.
+        """
+        a = self.arm_length_m / np.sqrt(2.0)
+        xy = np.array([[a, a], [-a, a], [-a, -a], [a, -a]])
+        yaw_sign = np.array([1.0, -1.0, 1.0, -1.0])
+        return xy, yaw_sign
+
+    def allocation(self) -> np.ndarray:
+        """Matrix (4, 4) mapping motor thrusts to [collective N, torque x, y, z N m]."""
+        xy, sign = self.rotor_layout()
+        return np.stack(
+            [np.ones(4), xy[:, 1], -xy[:, 0], sign * self.yaw_torque_per_thrust_m]
+        )
+
+
+# Gate frame geometry (the aperture size varies per gate and lives in the course).
+GATE_FRAME_WIDTH_M = 0.08
+GATE_DEPTH_M = 0.05
+FLOOR_CLEARANCE_M = 0.05
+
+
+def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 1.2) -> str:
+    """The MJCF text: drone, MAX_GATES mocap gates (render-only geometry) and a floor."""
+    xy, sign = params.rotor_layout()
+    ixx, iyy, izz = params.inertia_kgm2
+    km = params.yaw_torque_per_thrust_m
+    fmax = params.max_motor_thrust_n
+    sites = "\n".join(
+        f'      <site name="rotor{i}" pos="{x:.5f} {y:.5f} 0.01" size="0.03"/>'
+        for i, (x, y) in enumerate(xy)
+    )
+    props = "\n".join(
+        f'      <geom type="cylinder" pos="{x:.5f} {y:.5f} 0.015" size="0.06 0.004" '
+        f'rgba="0.2 0.2 0.2 0.6" mass="0"/>'
+        for x, y in xy
+    )
+    motors = "\n".join(
+        f'    <motor name="motor{i}" site="rotor{i}" gear="0 0 1 0 0 {s * km:.5f}" '
+        f'ctrllimited="true" ctrlrange="0 {fmax * 2:.4f}"/>'
+        for i, s in enumerate(sign)
+    )
+    half, w = render_gate_size_m / 2.0, GATE_FRAME_WIDTH_M / 2.0
+    gates = []
+    for g in range(MAX_GATES):
+        bars = [
+            (0, 0, half + w, GATE_DEPTH_M / 2, half + 2 * w, w),
+            (0, 0, -half - w, GATE_DEPTH_M / 2, half + 2 * w, w),
+            (0, half + w, 0, GATE_DEPTH_M / 2, w, half),
+            (0, -half - w, 0, GATE_DEPTH_M / 2, w, half),
+        ]
+        geoms = "".join(
+            f'<geom type="box" pos="{x} {y} {z}" size="{sx} {sy} {sz}" rgba="1 0.45 0 1"/>'
+            for x, y, z, sx, sy, sz in bars
+        )
+        gates.append(f'    <body name="gate{g}" mocap="true" pos="0 0 -10">{geoms}</body>')
+    gates_xml = "\n".join(gates)
+    return f"""<mujoco model="icarus_racing_quad">
+  <option timestep="{params.physics_dt_s}" integrator="Euler" jacobian="sparse" gravity="0 0 -{GRAVITY_MPS2}">
+    <flag contact="disable" constraint="disable"/>
+  </option>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="512" height="512" rgb1="0.25 0.3 0.35" rgb2="0.3 0.35 0.4"/>
+    <material name="grid" texture="grid" texrepeat="40 40"/>
+  </asset>
+  <worldbody>
+    <light pos="0 0 30" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="60 60 0.1" material="grid"/>
+    <body name="drone" pos="0 0 1">
+      <freejoint name="drone"/>
+      <inertial pos="0 0 0" mass="{params.mass_kg}" diaginertia="{ixx} {iyy} {izz}"/>
+      <geom type="box" size="0.05 0.05 0.02" rgba="0.1 0.4 0.9 1" mass="0"/>
+      <geom type="capsule" fromto="{xy[0, 0]} {xy[0, 1]} 0 {xy[2, 0]} {xy[2, 1]} 0" size="0.008" rgba="0.1 0.1 0.1 1" mass="0"/>
+      <geom type="capsule" fromto="{xy[1, 0]} {xy[1, 1]} 0 {xy[3, 0]} {xy[3, 1]} 0" size="0.008" rgba="0.1 0.1 0.1 1" mass="0"/>
+{props}
+{sites}
+      <camera name="chase" mode="trackcom" pos="-3 0 1.2" xyaxes="0 -1 0 0.35 0 1"/>
+    </body>
+{gates_xml}
+    <camera name="top" pos="0 0 28" xyaxes="1 0 0 0 1 0"/>
+  </worldbody>
+  <actuator>
+{motors}
+  </actuator>
+</mujoco>"""
+
+
+@functools.lru_cache(maxsize=8)
+def mj_model(params: DroneParams = DroneParams()) -> mujoco.MjModel:
+    """The compiled MuJoCo model (host side; used for rendering and to build the MJX model)."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(params))
+
+
+def mjx_model(params: DroneParams = DroneParams()) -> mjx.Model:
+    """The model on the default device (`mjx.put_model`), built once per env."""
+    return mjx.put_model(mj_model(params))
+
+
+@struct.dataclass
+class DynamicsScale:
+    """Per-episode physical randomization (1.0 = nominal)."""
+
+    mass: jax.Array  # () mass multiplier
+    thrust: jax.Array  # () thrust-coefficient multiplier
+    drag: jax.Array  # () drag multiplier
+
+    @classmethod
+    def nominal(cls) -> "DynamicsScale":
+        one = jnp.ones((), jnp.float32)
+        return cls(mass=one, thrust=one, drag=one)
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    """Rotation matrix (3, 3), body to world, from a MuJoCo quaternion (w, x, y, z)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def yaw_to_quat(yaw: jax.Array) -> jax.Array:
+    """Quaternion (w, x, y, z) of a rotation by `yaw` rad about world z."""
+    return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)], -1)
+
+
+def euler_from_mat(r: jax.Array) -> jax.Array:
+    """Roll, pitch, yaw (rad), ZYX convention, from a body-to-world rotation matrix."""
+    roll = jnp.arctan2(r[2, 1], r[2, 2])
+    pitch = jnp.arcsin(jnp.clip(-r[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(r[1, 0], r[0, 0])
+    return jnp.stack([roll, pitch, yaw])
+
+
+def _thrust_from_action(a: jax.Array, hover: float, fmax: float) -> jax.Array:
+    """Piecewise-linear map: -1 -> 0, 0 -> hover, +1 -> max, so a zero action hovers."""
+    return jnp.where(a >= 0, hover + a * (fmax - hover), hover * (1.0 + a))
+
+
+class Drone:
+    """Physics of one drone: turns a 4-value action into one 50 Hz control step of MJX physics."""
+
+    def __init__(self, params: DroneParams = DroneParams(), action_mode: ActionMode = ActionMode.CTBR):
+        self.params = params
+        self.action_mode = ActionMode(action_mode)
+        self.model = mjx_model(params)
+        self._mixer = jnp.asarray(np.linalg.inv(params.allocation()), jnp.float32)
+        self._inertia = jnp.asarray(params.inertia_kgm2, jnp.float32)
+        self._rate_gain = jnp.asarray(
+            [params.rate_gain_rp_per_s, params.rate_gain_rp_per_s, params.rate_gain_yaw_per_s], jnp.float32
+        )
+        self._max_rate = jnp.asarray(
+            [params.max_rate_rp_radps, params.max_rate_rp_radps, params.max_rate_yaw_radps], jnp.float32
+        )
+        # The drone body's index: the first body after the world.
+        self._body = 1
+
+    def motor_commands(self, action: jax.Array, body_rate: jax.Array) -> jax.Array:
+        """Commanded motor thrusts (4,) N, saturated, from the action and body rates (rad/s)."""
+        p = self.params
+        fmax, hover = p.max_motor_thrust_n, p.hover_motor_thrust_n
+        if self.action_mode is ActionMode.MOTORS:
+            return _thrust_from_action(jnp.clip(action, -1.0, 1.0), hover, fmax)
+        collective = _thrust_from_action(jnp.clip(action[0], -1.0, 1.0), 4 * hover, 4 * fmax)
+        rate_cmd = jnp.clip(action[1:], -1.0, 1.0) * self._max_rate
+        # Proportional rate loop with gyroscopic feed-forward: torque = I k (w_cmd - w) + w x I w.
+        torque = self._inertia * self._rate_gain * (rate_cmd - body_rate)
+        torque = torque + jnp.cross(body_rate, self._inertia * body_rate)
+        wrench = jnp.concatenate([collective[None], torque])
+        return jnp.clip(self._mixer @ wrench, 0.0, fmax)
+
+    def control_step(
+        self,
+        data: mjx.Data,
+        motor_thrust: jax.Array,
+        action: jax.Array,
+        wind_mps: jax.Array,
+        scale: DynamicsScale,
+    ) -> tuple[mjx.Data, jax.Array]:
+        """Advance one control step (`substeps` physics steps); returns new data and motor thrusts."""
+        p = self.params
+        lag = p.physics_dt_s / (p.motor_tau_s + p.physics_dt_s)  # exact for the implicit filter
+
+        def substep(carry, _):
+            data, thrust = carry
+            rot = quat_to_mat(data.qpos[3:7])
+            body_rate = data.qvel[3:6]  # free-joint angular velocity is in the body frame
+            cmd = self.motor_commands(action, body_rate)
+            thrust = thrust + lag * (cmd - thrust)
+            actual = thrust * scale.thrust
+            v_air = data.qvel[:3] - wind_mps
+            speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
+            drag = -scale.drag * (p.drag_linear_nspm + p.drag_quadratic_ns2pm2 * speed) * v_air
+            # A heavier drone accelerates less under the same forces: scale every non-gravity
+            # force by 1/mass_scale, applying the difference through xfrc_applied.
+            thrust_world = rot[:, 2] * jnp.sum(actual)
+            force = drag / scale.mass + thrust_world * (1.0 / scale.mass - 1.0)
+            xfrc = data.xfrc_applied.at[self._body, :3].set(force)
+            data = data.replace(ctrl=actual, xfrc_applied=xfrc)
+            data = mjx.step(self.model, data)
+            return (data, thrust), None
+
+        (data, motor_thrust), _ = jax.lax.scan(substep, (data, motor_thrust), None, length=p.substeps)
+        return data, motor_thrust

@@ -1,0 +1,195 @@
+"""Curriculum stages: the seed's StageConfig, the three default stages, and their stacked array form.
+
+Stages are plain frozen dataclasses on the host. `stack_stages` turns a tuple of them into one
+`StageTable` of arrays indexed by the stage number inside jit, so a promotion changes data, never
+shapes, and never recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from icarus_jax.envs.drone import MAX_GATES
+
+
+class Layout(enum.IntEnum):
+    """Base course layouts. Stored as ints so a stage's layout is data inside jit."""
+
+    STRAIGHT = 0
+    SLALOM = 1
+    RANDOM = 2
+    CIRCLE = 3  # Track Alpha's family: gates evenly spaced on a circle, each facing along it
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    """One curriculum stage: the seed's fields plus noise, wind, smoothing and reward pressure."""
+
+    n_gates: int = 3
+    layout: str = "straight"  # "straight" | "slalom" | "random" | "circle"
+    spacing: float = 5.0  # m between consecutive gates (circle: the radius is derived from it)
+    lateral: float = 0.0  # m, slalom's alternating y offset; random: max turn per gate in degrees
+    height: float = 2.0  # m, nominal gate-centre altitude
+    gate_size: float = 1.0  # m, square aperture side
+    # per-reset randomization
+    pos_noise_xy: float = 0.3  # m, uniform +-
+    pos_noise_z: float = 0.1  # m, uniform +-
+    yaw_noise_deg: float = 10.0  # gate yaw, uniform +-
+    size_noise: float = 0.0  # m, uniform +- on the aperture
+    heading_noise_deg: float = 0.0  # drone's initial yaw about the direction to gate 1
+    start_noise_m: float = 0.1  # drone's initial position, uniform +- per axis
+    wind_max_mps: float = 0.0  # limit on mean wind plus gusts
+    dynamics_noise: float = 0.0  # fractional +- on mass, thrust coefficient and drag (0 = nominal)
+    # promotion
+    promotion_threshold: float = 0.80
+    promotion_window: int = 100
+    # control
+    action_smoothing_alpha: float = 0.5
+    # reward pressure at this stage (the seed's SPEED_STAGE_CONFIGS) ...
+    w_forward_speed: float = 0.25
+    target_speed: float = 5.0
+    w_lateral_drift: float = 0.15
+    min_forward_speed: float = 0.5
+    # ... and the speed scheduler's entry -> target values within the stage
+    gate_time_budget_entry: float = 300.0  # control steps allowed between gates
+    gate_time_budget_target: float = 200.0
+    w_vel_align_entry: float = 0.3
+    w_vel_align_target: float = 0.5
+    speed_entry_fraction: float = 0.5  # speed terms start at this fraction of the stage's values
+
+    def validate(self, name: str = "stage") -> None:
+        """Raise ValueError naming the field and its allowed range."""
+        def need(ok: bool, field: str, allowed: str) -> None:
+            if not ok:
+                raise ValueError(f"{name}.{field}={getattr(self, field)!r}: must be {allowed}")
+
+        need(1 <= self.n_gates <= MAX_GATES, "n_gates", f"in [1, {MAX_GATES}]")
+        need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle")
+        need(self.spacing > 0, "spacing", "> 0")
+        need(self.height >= 0.5, "height", ">= 0.5 m")
+        need(self.gate_size > 0.3, "gate_size", "> 0.3 m")
+        for f in ("pos_noise_xy", "pos_noise_z", "yaw_noise_deg", "size_noise", "heading_noise_deg",
+                  "start_noise_m", "wind_max_mps", "dynamics_noise"):
+            need(getattr(self, f) >= 0, f, ">= 0")
+        need(self.dynamics_noise < 0.5, "dynamics_noise", "in [0, 0.5)")
+        need(0 < self.promotion_threshold <= 1, "promotion_threshold", "in (0, 1]")
+        need(1 <= self.promotion_window, "promotion_window", ">= 1")
+        need(0 < self.action_smoothing_alpha <= 1, "action_smoothing_alpha", "in (0, 1]")
+        need(self.target_speed > 0, "target_speed", "> 0")
+        need(self.gate_time_budget_entry >= 1, "gate_time_budget_entry", ">= 1 step")
+        need(self.gate_time_budget_target >= 1, "gate_time_budget_target", ">= 1 step")
+
+
+# The seed's three stages: 3 straight gates with little noise; 5 slalom gates with +-0.5 m jitter,
+# +-15 deg heading noise and 2 m/s gusts; 10 random gates with full randomization (70% to promote).
+DEFAULT_STAGES: tuple[StageConfig, ...] = (
+    StageConfig(
+        n_gates=3, layout="straight", spacing=5.0, height=2.0, gate_size=1.0,
+        pos_noise_xy=0.3, pos_noise_z=0.1, yaw_noise_deg=10.0,
+        w_forward_speed=0.25, target_speed=5.0, w_lateral_drift=0.15, min_forward_speed=0.5,
+        gate_time_budget_entry=300.0, gate_time_budget_target=200.0,
+        w_vel_align_entry=0.3, w_vel_align_target=0.4,
+    ),
+    StageConfig(
+        n_gates=5, layout="slalom", spacing=5.0, lateral=1.5, height=2.0, gate_size=1.0,
+        pos_noise_xy=0.5, pos_noise_z=0.2, yaw_noise_deg=15.0, size_noise=0.1,
+        heading_noise_deg=15.0, wind_max_mps=2.0,
+        w_forward_speed=0.50, target_speed=7.5, w_lateral_drift=0.30, min_forward_speed=0.8,
+        gate_time_budget_entry=250.0, gate_time_budget_target=150.0,
+        w_vel_align_entry=0.4, w_vel_align_target=0.7,
+    ),
+    StageConfig(
+        n_gates=10, layout="random", spacing=5.0, lateral=40.0, height=2.5, gate_size=1.2,
+        pos_noise_xy=0.5, pos_noise_z=0.3, yaw_noise_deg=15.0, size_noise=0.1,
+        heading_noise_deg=20.0, wind_max_mps=3.0, dynamics_noise=0.1,
+        promotion_threshold=0.70,
+        w_forward_speed=0.85, target_speed=10.0, w_lateral_drift=0.55, min_forward_speed=1.0,
+        gate_time_budget_entry=200.0, gate_time_budget_target=120.0,
+        w_vel_align_entry=0.5, w_vel_align_target=0.8,
+    ),
+)
+
+
+@struct.dataclass
+class StageTable:
+    """Every stage's numbers stacked along a leading stage axis: arrays of shape (n_stages,)."""
+
+    n_gates: jax.Array
+    layout: jax.Array
+    spacing: jax.Array
+    lateral: jax.Array
+    height: jax.Array
+    gate_size: jax.Array
+    pos_noise_xy: jax.Array
+    pos_noise_z: jax.Array
+    yaw_noise_rad: jax.Array
+    size_noise: jax.Array
+    heading_noise_rad: jax.Array
+    start_noise_m: jax.Array
+    wind_max_mps: jax.Array
+    dynamics_noise: jax.Array
+    promotion_threshold: jax.Array
+    promotion_window: jax.Array
+    action_smoothing_alpha: jax.Array
+    w_forward_speed: jax.Array
+    target_speed: jax.Array
+    w_lateral_drift: jax.Array
+    min_forward_speed: jax.Array
+    gate_time_budget_entry: jax.Array
+    gate_time_budget_target: jax.Array
+    w_vel_align_entry: jax.Array
+    w_vel_align_target: jax.Array
+    speed_entry_fraction: jax.Array
+
+    @property
+    def n_stages(self) -> int:
+        return self.n_gates.shape[0]
+
+    def at(self, stage: jax.Array) -> "StageTable":
+        """The row of one stage (a traced int is fine): every field becomes a scalar."""
+        return jax.tree_util.tree_map(lambda x: x[stage], self)
+
+
+def stack_stages(stages: tuple[StageConfig, ...]) -> StageTable:
+    """Validate the stages and stack them into a StageTable."""
+    if not stages:
+        raise ValueError("stages: need at least one stage")
+    for i, s in enumerate(stages):
+        s.validate(f"stages[{i}]")
+
+    def col(f, dtype=jnp.float32):
+        return jnp.asarray([f(s) for s in stages], dtype)
+
+    return StageTable(
+        n_gates=col(lambda s: s.n_gates, jnp.int32),
+        layout=col(lambda s: Layout[s.layout.upper()].value, jnp.int32),
+        spacing=col(lambda s: s.spacing),
+        lateral=col(lambda s: s.lateral),
+        height=col(lambda s: s.height),
+        gate_size=col(lambda s: s.gate_size),
+        pos_noise_xy=col(lambda s: s.pos_noise_xy),
+        pos_noise_z=col(lambda s: s.pos_noise_z),
+        yaw_noise_rad=col(lambda s: s.yaw_noise_deg * jnp.pi / 180),
+        size_noise=col(lambda s: s.size_noise),
+        heading_noise_rad=col(lambda s: s.heading_noise_deg * jnp.pi / 180),
+        start_noise_m=col(lambda s: s.start_noise_m),
+        wind_max_mps=col(lambda s: s.wind_max_mps),
+        dynamics_noise=col(lambda s: s.dynamics_noise),
+        promotion_threshold=col(lambda s: s.promotion_threshold),
+        promotion_window=col(lambda s: s.promotion_window, jnp.int32),
+        action_smoothing_alpha=col(lambda s: s.action_smoothing_alpha),
+        w_forward_speed=col(lambda s: s.w_forward_speed),
+        target_speed=col(lambda s: s.target_speed),
+        w_lateral_drift=col(lambda s: s.w_lateral_drift),
+        min_forward_speed=col(lambda s: s.min_forward_speed),
+        gate_time_budget_entry=col(lambda s: s.gate_time_budget_entry),
+        gate_time_budget_target=col(lambda s: s.gate_time_budget_target),
+        w_vel_align_entry=col(lambda s: s.w_vel_align_entry),
+        w_vel_align_target=col(lambda s: s.w_vel_align_target),
+        speed_entry_fraction=col(lambda s: s.speed_entry_fraction),
+    )
