@@ -193,3 +193,10 @@ def stack_stages(stages: tuple[StageConfig, ...]) -> StageTable:
         w_vel_align_target=col(lambda s: s.w_vel_align_target),
         speed_entry_fraction=col(lambda s: s.speed_entry_fraction),
     )
+
+
+# Named stage sets a config can pick (`TrainConfig.stages`).
+STAGE_SETS: dict[str, tuple[StageConfig, ...]] = {
+    "default": DEFAULT_STAGES,
+    "stage0": DEFAULT_STAGES[:1],  # only the first stage: quick learning checks
+}

@@ -1,0 +1,153 @@
+"""Training configuration: one frozen dataclass, its validation, and the named presets.
+
+Presets are instances (`PRESETS[name]`); the CLI overrides fields with `dataclasses.replace`.
+The resolved config is saved as JSON beside every checkpoint, and `config_hash` names it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config value is out of range; the message names the field and what is allowed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    # run
+    total_steps: int = 200_000_000  # env steps over all envs
+    seed: int = 0
+    # environment
+    num_envs: int = 8192
+    action_mode: str = "ctbr"  # "ctbr" (collective thrust + body rates) or "motors"
+    stages: str = "default"  # named stage set (envs.stages)
+    max_episode_steps: int = 1000  # control steps (50 Hz)
+    # PPO
+    unroll_length: int = 32
+    num_minibatches: int = 8
+    update_epochs: int = 4
+    learning_rate: float = 3e-4
+    lr_schedule: str = "constant"  # "constant" or "linear" (to 0 at total_steps)
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: tuple[int, ...] = (256, 256)
+    init_log_std: float = -0.5
+    reward_scale: float = 1.0
+    normalize_advantage: bool = True
+    # host loop
+    iterations_per_chunk: int = 10  # train iterations per compiled call (one progress update)
+    checkpoint_every_chunks: int = 10
+    keep_checkpoints: int = 3
+    eval_every_chunks: int = 20  # 0 disables periodic Track Alpha evaluation
+    eval_episodes: int = 100
+    devices: str = "1"  # "1" or "all": shard the env batch over local devices
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.steps_per_iteration // self.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, -(-self.total_steps // self.steps_per_iteration))
+
+    def validate(self) -> "TrainConfig":
+        """Raise ConfigError naming the first bad field and its allowed range."""
+        def need(ok: bool, field: str, allowed: str) -> None:
+            if not ok:
+                raise ConfigError(f"{field}={getattr(self, field)!r}: must be {allowed}")
+
+        need(self.total_steps > 0, "total_steps", "> 0")
+        need(self.num_envs >= 1, "num_envs", ">= 1")
+        need(self.action_mode in ("ctbr", "motors"), "action_mode", "'ctbr' or 'motors'")
+        from icarus_jax.envs.stages import STAGE_SETS
+        need(self.stages in STAGE_SETS, "stages", f"one of {sorted(STAGE_SETS)}")
+        need(self.max_episode_steps >= 1, "max_episode_steps", ">= 1")
+        need(self.unroll_length >= 1, "unroll_length", ">= 1")
+        need(self.num_minibatches >= 1, "num_minibatches", ">= 1")
+        need(self.steps_per_iteration % self.num_minibatches == 0, "num_minibatches",
+             f"a divisor of num_envs*unroll_length={self.steps_per_iteration}")
+        need(self.update_epochs >= 1, "update_epochs", ">= 1")
+        need(0 < self.learning_rate < 1, "learning_rate", "in (0, 1)")
+        need(self.lr_schedule in ("constant", "linear"), "lr_schedule", "'constant' or 'linear'")
+        need(0 < self.gamma <= 1, "gamma", "in (0, 1]")
+        need(0 <= self.gae_lambda <= 1, "gae_lambda", "in [0, 1]")
+        need(0 < self.clip_eps < 1, "clip_eps", "in (0, 1)")
+        need(self.ent_coef >= 0, "ent_coef", ">= 0")
+        need(self.vf_coef >= 0, "vf_coef", ">= 0")
+        need(self.max_grad_norm > 0, "max_grad_norm", "> 0")
+        need(len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), "hidden",
+             "one or more positive layer widths, e.g. 256,256")
+        need(-5 <= self.init_log_std <= 1, "init_log_std", "in [-5, 1]")
+        need(self.reward_scale > 0, "reward_scale", "> 0")
+        need(self.iterations_per_chunk >= 1, "iterations_per_chunk", ">= 1")
+        need(self.checkpoint_every_chunks >= 1, "checkpoint_every_chunks", ">= 1")
+        need(self.keep_checkpoints >= 1, "keep_checkpoints", ">= 1")
+        need(self.eval_every_chunks >= 0, "eval_every_chunks", ">= 0 (0 disables)")
+        need(1 <= self.eval_episodes <= 10_000, "eval_episodes", "in [1, 10000]")
+        need(self.devices == "all" or (self.devices.isdigit() and int(self.devices) >= 1), "devices",
+             "'all' or a positive device count")
+        return self
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ConfigError(f"unknown config field(s) {', '.join(unknown)}")
+        data = dict(data)
+        if "hidden" in data:
+            data["hidden"] = tuple(data["hidden"])
+        return cls(**data)
+
+
+def config_hash(config: TrainConfig) -> str:
+    """Short stable hash of the resolved config (names the run's settings in results)."""
+    blob = json.dumps(config.to_json(), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # Thousands of parallel envs: the fast path on a GPU; on a CPU `resolve_for_backend` shrinks
+    # the batch so the same command still learns stage 0 in minutes.
+    "default": TrainConfig(),
+    # The seed's PPO_KWARGS exactly: 10 envs x 2048 steps, batch 64, 10 epochs, lr 3e-4,
+    # gamma 0.99, lambda 0.95, clip 0.2, ent 0.01, [256, 256].
+    "seed": TrainConfig(
+        total_steps=6_000_000, num_envs=10, unroll_length=2048, num_minibatches=320,
+        update_epochs=10, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
+        ent_coef=0.01, max_grad_norm=0.5, hidden=(256, 256), iterations_per_chunk=1,
+        checkpoint_every_chunks=10, eval_every_chunks=25),
+    # Tiny: finishes in about a minute on a 2-core CPU (tests, CI, the notebook's CI run).
+    "smoke": TrainConfig(
+        total_steps=64 * 16 * 40, num_envs=64, unroll_length=16, num_minibatches=4, update_epochs=2,
+        learning_rate=1e-3, hidden=(64, 64), iterations_per_chunk=10, checkpoint_every_chunks=2,
+        eval_every_chunks=0, eval_episodes=8, max_episode_steps=400),
+}
+
+# The CPU form of the default preset: measured to learn stage 0 on a 2-core CPU in minutes.
+CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=4,
+                                             update_epochs=4, iterations_per_chunk=5,
+                                             checkpoint_every_chunks=10, eval_every_chunks=0)
+
+
+def resolve_for_backend(config: TrainConfig, preset: str, backend: str,
+                        explicit: set[str]) -> TrainConfig:
+    """The default preset on a CPU gets CPU-sized batches, except fields the user set."""
+    if preset != "default" or backend != "cpu":
+        return config
+    return dataclasses.replace(config, **{k: v for k, v in CPU_DEFAULT_OVERRIDES.items() if k not in explicit})

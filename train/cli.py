@@ -1,0 +1,103 @@
+"""`python -m icarus_jax.train`: presets, one flag per config field, clear errors (exit 2)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from icarus_jax.config import PRESETS, ConfigError, TrainConfig, resolve_for_backend
+
+EXIT_BAD_INPUT = 2
+EXIT_DIVERGED = 3
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2, no usage wall
+        self.exit(EXIT_BAD_INPUT, f"error: {message} (see --help)\n")
+
+
+def _parse_value(field: dataclasses.Field, text: str) -> Any:
+    name = field.name
+    default = field.default
+    try:
+        if isinstance(default, bool):
+            low = text.lower()
+            if low not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError
+            return low in ("true", "1", "yes")
+        if isinstance(default, int):
+            return int(float(text)) if "e" in text.lower() else int(text.replace("_", ""))
+        if isinstance(default, float):
+            return float(text)
+        if isinstance(default, tuple):
+            return tuple(int(x) for x in text.split(",") if x.strip())
+        return text
+    except ValueError:
+        kind = type(default).__name__ if not isinstance(default, tuple) else "comma-separated ints"
+        raise ConfigError(f"{name}={text!r}: must be {kind}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m icarus_jax.train",
+                description="Train the racing policy through the 3 -> 5 -> 10 gate curriculum.",
+                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--preset", default="default", help=f"one of {sorted(PRESETS)}")
+    p.add_argument("--out", default=None, help="run directory (default: runs/<preset>-<time>)")
+    p.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a stopped run")
+    p.add_argument("--no-progress", action="store_true", help="no progress line")
+    fields = p.add_argument_group("config fields (override the preset; defaults shown are the default preset's)")
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
+        fields.add_argument(flag, dest=f"field_{f.name}", default=None, metavar="V", help=f"(default: {shown})")
+    return p
+
+
+def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
+    if args.preset not in PRESETS:
+        raise ConfigError(f"preset={args.preset!r}: must be one of {sorted(PRESETS)}")
+    overrides = {}
+    for f in dataclasses.fields(TrainConfig):
+        text = getattr(args, f"field_{f.name}")
+        if text is not None:
+            overrides[f.name] = _parse_value(f, text)
+    config = dataclasses.replace(PRESETS[args.preset], **overrides)
+    config = resolve_for_backend(config, args.preset, backend, set(overrides))
+    return config.validate()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from icarus_jax.checkpoint import CheckpointError
+    from icarus_jax.train.loop import RunError, TrainingDiverged, train
+    try:
+        import jax
+        backend = jax.default_backend()
+        if args.resume:
+            run_dir = Path(args.resume)
+            config = None
+        else:
+            config = config_from_args(args, backend)
+            run_dir = Path(args.out or f"runs/{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+        print(f"icarus_jax: {'resuming ' + str(run_dir) if args.resume else 'run ' + str(run_dir)} on "
+              f"{backend} ({jax.device_count()} device(s))", flush=True)
+        if config is not None:
+            print(f"  {config.num_envs} envs x {config.unroll_length} steps, {config.num_iterations} "
+                  f"iterations, {config.total_steps:,} env steps", flush=True)
+        results = train(config if config is not None else TrainConfig(), run_dir, resume=bool(args.resume),
+                        show_progress=not args.no_progress)
+    except (ConfigError, RunError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except TrainingDiverged as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_DIVERGED
+    status = results["status"]
+    print(f"{status}: {results['env_steps']:,.0f} env steps in {results['wall_s']:.0f} s "
+          f"({results['env_steps_per_s']:,.0f} steps/s), stage {results['curriculum_stage']}; "
+          f"results in {run_dir / 'results.json'}")
+    return 0

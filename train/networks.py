@@ -1,0 +1,97 @@
+"""Policy and value networks: MLPs, and a tanh-squashed Gaussian policy with an exact log-prob.
+
+The policy's log-std is a state-independent parameter. Actions are `tanh(u)` with
+`u ~ N(mean, std)`; rollouts store `u` so the update recomputes log-probs without `atanh`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+LOG_2PI = jnp.log(2.0 * jnp.pi)
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    out_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            x = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+@struct.dataclass
+class Params:
+    policy: dict
+    value: dict
+    log_std: jax.Array  # (action_size,)
+
+
+@struct.dataclass
+class Networks:
+    """The two networks' apply functions (static: no arrays)."""
+
+    policy: MLP = struct.field(pytree_node=False)
+    value: MLP = struct.field(pytree_node=False)
+
+    def mean(self, params: Params, obs: jax.Array) -> jax.Array:
+        return self.policy.apply(params.policy, obs)
+
+    def value_fn(self, params: Params, obs: jax.Array) -> jax.Array:
+        return self.value.apply(params.value, obs)[..., 0]
+
+
+def make_networks(obs_size: int, action_size: int, hidden: Sequence[int], key: jax.Array,
+                  init_log_std: float) -> tuple[Networks, Params]:
+    """Networks and freshly initialized parameters. The policy's last layer starts small, so the
+    initial mean action is near zero: hover thrust and level flight."""
+    nets = Networks(policy=MLP(tuple(hidden), action_size, out_scale=0.01),
+                    value=MLP(tuple(hidden), 1, out_scale=1.0))
+    k_pi, k_v = jax.random.split(key)
+    dummy = jnp.zeros((1, obs_size))
+    params = Params(policy=nets.policy.init(k_pi, dummy), value=nets.value.init(k_v, dummy),
+                    log_std=jnp.full((action_size,), init_log_std, jnp.float32))
+    return nets, params
+
+
+def gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log-density of u under a diagonal Gaussian, summed over the last axis."""
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * LOG_2PI, axis=-1)
+
+
+def tanh_log_det_jacobian(u: jax.Array) -> jax.Array:
+    """log |d tanh(u) / du| summed over the last axis, in a form stable for large |u|."""
+    return jnp.sum(2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def squashed_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log-probability of the action tanh(u): the Gaussian's, corrected for the squash."""
+    return gaussian_log_prob(u, mean, log_std) - tanh_log_det_jacobian(u)
+
+
+def gaussian_entropy(log_std: jax.Array) -> jax.Array:
+    """Entropy of the pre-squash Gaussian (the squash's correction depends on the sample)."""
+    return jnp.sum(log_std + 0.5 * (LOG_2PI + 1.0), axis=-1)
+
+
+def sample_action(nets: Networks, params: Params, obs: jax.Array, key: jax.Array):
+    """Stochastic action for rollouts: returns (action, u, log_prob)."""
+    mean = nets.mean(params, obs)
+    u = mean + jnp.exp(params.log_std) * jax.random.normal(key, mean.shape)
+    return jnp.tanh(u), u, squashed_log_prob(u, mean, params.log_std)
+
+
+def make_policy_fn(nets: Networks) -> Callable[[Params, jax.Array], jax.Array]:
+    """Deterministic policy for evaluation: the mean action, squashed."""
+    def policy_fn(params: Params, obs: jax.Array) -> jax.Array:
+        return jnp.tanh(nets.mean(params, obs))
+    return policy_fn

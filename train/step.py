@@ -1,0 +1,206 @@
+"""The fused training step: rollout, curriculum, GAE and PPO epochs in one pure function.
+
+`make_train_step(config, env)` returns `train_step(TrainState) -> (TrainState, metrics)`;
+`make_train_chunk` scans it over a chunk of iterations under one `jit` with the state donated,
+so the host sees the device once per chunk. Nothing in here calls back to Python.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from brax.envs.base import State
+from flax import struct
+
+from icarus_jax.config import TrainConfig
+from icarus_jax.envs.curriculum import CurriculumState, init_curriculum, success_rate, update_curriculum
+from icarus_jax.envs.env import RacingEnv, set_curriculum
+from icarus_jax.train.gae import compute_gae
+from icarus_jax.train.losses import Batch, ppo_loss
+from icarus_jax.train.networks import Networks, Params, make_networks, sample_action
+
+
+@struct.dataclass
+class TrainState:
+    params: Params
+    opt_state: optax.OptState
+    env_state: State  # batched over num_envs
+    curriculum: CurriculumState
+    key: jax.Array
+    iteration: jax.Array  # () int32 training iterations done
+    env_steps: jax.Array  # () float32 env steps done (float: int32 overflows past 2^31)
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array
+    u: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    truncation: jax.Array
+    final_obs: jax.Array
+    success: jax.Array
+    crashed: jax.Array
+    timed_out: jax.Array
+    gates_passed: jax.Array
+    n_gates: jax.Array
+    episode_return: jax.Array
+    episode_steps: jax.Array
+    jerk_mean: jax.Array
+    terms: dict
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    if config.lr_schedule == "linear":
+        updates = config.num_iterations * config.update_epochs * config.num_minibatches
+        lr = optax.linear_schedule(config.learning_rate, 0.0, max(updates, 1))
+    else:
+        lr = config.learning_rate
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
+
+
+def build(config: TrainConfig, env: RacingEnv) -> tuple[Networks, optax.GradientTransformation]:
+    nets, _ = make_networks(env.observation_size, env.action_size, config.hidden,
+                            jax.random.PRNGKey(0), config.init_log_std)
+    return nets, make_optimizer(config)
+
+
+def init_train_state(config: TrainConfig, env: RacingEnv) -> TrainState:
+    """Fresh parameters, optimizer, env batch at stage 0 and curriculum, all from `config.seed`."""
+    key = jax.random.PRNGKey(config.seed)
+    key, k_net, k_env = jax.random.split(key, 3)
+    _, params = make_networks(env.observation_size, env.action_size, config.hidden, k_net,
+                              config.init_log_std)
+    optimizer = make_optimizer(config)
+    env_state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_env, config.num_envs))
+    ts = TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,
+                      curriculum=init_curriculum(env.table), key=key,
+                      iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
+    return unalias(ts)
+
+
+def unalias(tree):
+    """A copy in which no two leaves share a buffer (jit may return one buffer for equal outputs,
+    and a donated argument must not hold the same buffer twice)."""
+    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
+
+
+def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState], tuple[TrainState, dict]]:
+    """One PPO iteration as a pure function of the TrainState."""
+    nets, optimizer = build(config, env)
+    step_env = jax.vmap(env.step)
+    table = env.table
+    n_samples = config.steps_per_iteration
+
+    def rollout_step(carry, _):
+        env_state, params, key = carry
+        key, k_act = jax.random.split(key)
+        obs = env_state.obs
+        action, u, log_prob = sample_action(nets, params, obs, k_act)
+        value = nets.value_fn(params, obs)
+        nxt = step_env(env_state, action)
+        info = nxt.info
+        tr = Transition(
+            obs=obs, u=u, log_prob=log_prob, value=value, reward=nxt.reward * config.reward_scale,
+            done=nxt.done, truncation=info["truncation"], final_obs=info["final_obs"],
+            success=info["success"], crashed=info["crashed"], timed_out=info["timed_out"],
+            gates_passed=info["gates_passed"], n_gates=info["n_gates"],
+            episode_return=info["episode_return"], episode_steps=info["episode_steps"],
+            jerk_mean=info["jerk_mean"], terms=nxt.metrics)
+        return (nxt, params, key), tr
+
+    def sgd_epoch(carry, _):
+        params, opt_state, key, batch = carry
+        key, k_perm = jax.random.split(key)
+        perm = jax.random.permutation(k_perm, n_samples)
+        shuffled = jax.tree_util.tree_map(
+            lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), batch)
+
+        def sgd_step(carry, mb):
+            params, opt_state = carry
+            grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+            (_, parts), grads = grad_fn(params, nets, mb, clip_eps=config.clip_eps,
+                                        vf_coef=config.vf_coef, ent_coef=config.ent_coef,
+                                        normalize_advantage=config.normalize_advantage)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            parts["grad_norm"] = optax.global_norm(grads)
+            return (params, opt_state), parts
+
+        (params, opt_state), parts = jax.lax.scan(sgd_step, (params, opt_state), shuffled)
+        return (params, opt_state, key, batch), parts
+
+    def train_step(ts: TrainState) -> tuple[TrainState, dict]:
+        key, k_roll, k_sgd = jax.random.split(ts.key, 3)
+        cur = ts.curriculum
+        env_state = set_curriculum(ts.env_state, cur.stage, cur.speed_progress)
+        (env_state, _, _), tr = jax.lax.scan(
+            rollout_step, (env_state, ts.params, k_roll), None, length=config.unroll_length)
+
+        # Episode outcomes, in time order, drive the curriculum and the speed scheduler.
+        def curriculum_step(c, xs):
+            done, success = xs
+            return update_curriculum(c, table, done > 0, success), None
+
+        cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, tr.success))
+
+        next_values = nets.value_fn(ts.params, tr.final_obs)
+        advantages, targets = compute_gae(tr.reward, tr.value, next_values, tr.done, tr.truncation,
+                                          config.gamma, config.gae_lambda)
+        flat = lambda x: x.reshape((n_samples,) + x.shape[2:])  # noqa: E731
+        batch = Batch(obs=flat(tr.obs), u=flat(tr.u), log_prob=flat(tr.log_prob),
+                      advantage=flat(advantages), target=flat(targets))
+        (params, opt_state, _, _), parts = jax.lax.scan(
+            sgd_epoch, (ts.params, ts.opt_state, k_sgd, batch), None, length=config.update_epochs)
+
+        done = tr.done > 0
+        metrics = {k: jnp.mean(v) for k, v in parts.items()}
+        metrics.update({
+            "reward/total": jnp.mean(tr.reward),
+            "episodes": jnp.sum(done.astype(jnp.float32)),
+            "episode/success": _masked_mean(tr.success.astype(jnp.float32), done),
+            "episode/crashed": _masked_mean(tr.crashed.astype(jnp.float32), done),
+            "episode/timed_out": _masked_mean(tr.timed_out.astype(jnp.float32), done),
+            "episode/gates_passed": _masked_mean(tr.gates_passed.astype(jnp.float32), done),
+            "episode/gate_fraction": _masked_mean(tr.gates_passed / jnp.maximum(tr.n_gates, 1), done),
+            "episode/return": _masked_mean(tr.episode_return, done),
+            "episode/length_steps": _masked_mean(tr.episode_steps.astype(jnp.float32), done),
+            "episode/jerk_mean": _masked_mean(tr.jerk_mean, done),
+            "curriculum/stage": cur.stage.astype(jnp.float32),
+            "curriculum/success_rate": success_rate(cur, table),
+            "curriculum/speed_progress": cur.speed_progress,
+            "curriculum/promotions": cur.promotions.astype(jnp.float32),
+            "policy/std": jnp.mean(jnp.exp(params.log_std)),
+            "value/mean": jnp.mean(tr.value),
+        })
+        metrics.update({k: jnp.mean(v) for k, v in tr.terms.items()})
+        params_finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)]))
+        metrics["health/finite"] = (params_finite & jnp.isfinite(metrics["loss/total"])).astype(jnp.float32)
+        ts = TrainState(params=params, opt_state=opt_state, env_state=env_state, curriculum=cur,
+                        key=key, iteration=ts.iteration + 1, env_steps=ts.env_steps + n_samples)
+        return ts, metrics
+
+    return train_step
+
+
+def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None = None):
+    """jit of a lax.scan of the train step over a chunk of iterations; the state is donated.
+
+    Returns per-iteration metrics stacked along a leading axis of length `iterations`.
+    """
+    train_step = make_train_step(config, env)
+    n = iterations or config.iterations_per_chunk
+
+    def chunk(ts: TrainState) -> tuple[TrainState, dict]:
+        return jax.lax.scan(lambda c, _: train_step(c), ts, None, length=n)
+
+    return jax.jit(chunk, donate_argnums=0)
