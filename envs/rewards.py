@@ -22,7 +22,7 @@ class RewardParams:
 
     w_gate: float = 10.0  # per gate passed
     lap_bonus: float = 20.0  # extra on the last gate
-    w_progress: float = 1.0  # per metre of approach to the next gate's centre
+    w_progress: float = 2.0  # per metre of approach to the next gate's centre
     w_proximity: float = 1.0  # per second, peak of the aperture Gaussian
     approach_range: float = 5.0  # m on the approach side where the Gaussian acts
     w_heading: float = 0.2  # per second, body x axis toward the next gate

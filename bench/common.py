@@ -1,0 +1,65 @@
+"""Shared bits of the benchmarks: timing, device description, table printing, JSON output."""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+
+
+def device_info() -> dict[str, Any]:
+    dev = jax.devices()[0]
+    import mujoco
+    info = {"backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
+            "device_count": jax.device_count(), "jax": jax.__version__, "mujoco": mujoco.__version__,
+            "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+    try:
+        import brax
+        info["brax"] = brax.__version__
+    except ImportError:
+        pass
+    return info
+
+
+def peak_memory_bytes() -> int | None:
+    stats = jax.devices()[0].memory_stats() if hasattr(jax.devices()[0], "memory_stats") else None
+    return (stats or {}).get("peak_bytes_in_use")
+
+
+def time_call(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
+    """Median wall time of `fn()` (which must block until its device work is done)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+def print_table(rows: list[dict[str, Any]], columns: list[str]) -> None:
+    widths = {c: max(len(c), *(len(_fmt(r.get(c))) for r in rows)) for c in columns}
+    print(" | ".join(c.rjust(widths[c]) for c in columns))
+    print("-+-".join("-" * widths[c] for c in columns))
+    for r in rows:
+        print(" | ".join(_fmt(r.get(c)).rjust(widths[c]) for c in columns))
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
+    if isinstance(v, int):
+        return f"{v:,}"
+    return str(v)
+
+
+def write_json(path: str | None, doc: dict[str, Any]) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(doc, indent=2, default=float))
