@@ -18,7 +18,8 @@ from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.stages import STAGE_SETS
 from icarus_jax.progress import MetricsLog, ProgressBar
 from icarus_jax.train.networks import make_networks, make_policy_fn
-from icarus_jax.train.step import TrainState, init_train_state, make_train_chunk, unalias
+from icarus_jax.train.step import (
+    TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
 
 RESULTS_VERSION = "1.0"
 
@@ -119,7 +120,9 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, sho
 
     if evaluator is None and config.eval_every_chunks > 0:
         evaluator = default_evaluator(config)
-    chunk = make_train_chunk(config, env)
+    mesh = make_mesh(config.devices)
+    ts = shard_train_state(ts, mesh)
+    chunk = make_train_chunk(config, env, mesh=mesh, template=ts)
     metrics_log = MetricsLog(run_dir)
     start_iteration = int(ts.iteration)
     bar = ProgressBar(total_steps, start_steps=int(ts.env_steps)) if show_progress else None

@@ -11,16 +11,21 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from brax.envs.base import State
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from icarus_jax.config import TrainConfig
+from icarus_jax.config import ConfigError, TrainConfig
 from icarus_jax.envs.curriculum import CurriculumState, init_curriculum, success_rate, update_curriculum
 from icarus_jax.envs.env import RacingEnv, set_curriculum
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
 from icarus_jax.train.networks import Networks, Params, make_networks, sample_action
+
+
+DATA_AXIS = "data"
 
 
 @struct.dataclass
@@ -192,10 +197,42 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
     return train_step
 
 
-def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None = None):
+def make_mesh(devices: str = "1") -> Mesh | None:
+    """A 1-D mesh over the local devices for `devices="all"` (or a count); None for one device."""
+    avail = jax.devices()
+    n = len(avail) if devices == "all" else int(devices)
+    if n > len(avail):
+        raise ConfigError(f"devices={devices!r}: only {len(avail)} device(s) visible")
+    return None if n == 1 else Mesh(np.array(avail[:n]), (DATA_AXIS,))
+
+
+def state_shardings(ts: TrainState, mesh: Mesh):
+    """Env batch split over the mesh's data axis; parameters, optimizer, curriculum replicated.
+
+    XLA then inserts the all-reduce of gradients and metrics itself."""
+    batched = NamedSharding(mesh, P(DATA_AXIS))
+    replicated = NamedSharding(mesh, P())
+    env_sh = jax.tree_util.tree_map(lambda x: batched if np.ndim(x) else replicated, ts.env_state)
+    rest = jax.tree_util.tree_map(lambda _: replicated, ts.replace(env_state=None))
+    return rest.replace(env_state=env_sh)
+
+
+def shard_train_state(ts: TrainState, mesh: Mesh | None) -> TrainState:
+    if mesh is None:
+        return ts
+    n = mesh.devices.size
+    num_envs = ts.env_state.obs.shape[0]
+    if num_envs % n:
+        raise ConfigError(f"num_envs={num_envs}: must be divisible by the {n} devices it is sharded over")
+    return jax.device_put(ts, state_shardings(ts, mesh))
+
+
+def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None = None,
+                     mesh: Mesh | None = None, template: TrainState | None = None):
     """jit of a lax.scan of the train step over a chunk of iterations; the state is donated.
 
-    Returns per-iteration metrics stacked along a leading axis of length `iterations`.
+    Returns per-iteration metrics stacked along a leading axis of length `iterations`. With a
+    mesh (and a `template` state to read the tree from), the env batch stays sharded across calls.
     """
     train_step = make_train_step(config, env)
     n = iterations or config.iterations_per_chunk
@@ -203,4 +240,10 @@ def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None
     def chunk(ts: TrainState) -> tuple[TrainState, dict]:
         return jax.lax.scan(lambda c, _: train_step(c), ts, None, length=n)
 
-    return jax.jit(chunk, donate_argnums=0)
+    if mesh is None:
+        return jax.jit(chunk, donate_argnums=0)
+    if template is None:
+        raise ValueError("make_train_chunk: a sharded chunk needs a template TrainState")
+    shardings = state_shardings(template, mesh)
+    return jax.jit(chunk, in_shardings=(shardings,), out_shardings=(shardings, NamedSharding(mesh, P())),
+                   donate_argnums=0)
