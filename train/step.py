@@ -60,6 +60,10 @@ class Transition:
     terms: dict
 
 
+# optax renamed global_norm to tree.norm; support the versions of jax 0.10 and of newer images.
+_global_norm = optax.tree.norm if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm
+
+
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
     if config.lr_schedule == "linear":
         updates = config.num_iterations * config.update_epochs * config.num_minibatches
@@ -138,7 +142,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
                                         normalize_advantage=config.normalize_advantage)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
-            parts["grad_norm"] = optax.global_norm(grads)
+            parts["grad_norm"] = _global_norm(grads)
             return (params, opt_state), parts
 
         (params, opt_state), parts = jax.lax.scan(sgd_step, (params, opt_state), shuffled)

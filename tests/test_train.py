@@ -1,0 +1,186 @@
+"""PPO pieces against independent references, and the fused step's compile/determinism/learning."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from icarus_jax.config import PRESETS
+from icarus_jax.envs import StageConfig, make_env
+from icarus_jax.train.gae import compute_gae
+from icarus_jax.train.losses import Batch, ppo_loss
+from icarus_jax.train.networks import squashed_log_prob
+from icarus_jax.train.step import init_train_state, make_train_chunk
+
+
+# -- GAE ----------------------------------------------------------------------------------------
+def numpy_gae(rewards, values, next_values, dones, truncs, gamma, lam):
+    """Reference loop, written out step by step."""
+    T, B = rewards.shape
+    adv = np.zeros((T, B))
+    for b in range(B):
+        running = 0.0
+        for t in reversed(range(T)):
+            if dones[t, b]:
+                # episode ended at t: bootstrap only a truncation, never continue the chain
+                boot = next_values[t, b] if truncs[t, b] else 0.0
+                running = rewards[t, b] + gamma * boot - values[t, b]
+            else:
+                running = rewards[t, b] + gamma * next_values[t, b] - values[t, b] + gamma * lam * running
+            adv[t, b] = running
+    return adv, adv + values
+
+
+def test_gae_matches_numpy_reference():
+    rng = np.random.default_rng(0)
+    T, B = 17, 5
+    rewards = rng.normal(size=(T, B))
+    values = rng.normal(size=(T, B))
+    next_values = rng.normal(size=(T, B))
+    dones = rng.random((T, B)) < 0.2
+    truncs = dones & (rng.random((T, B)) < 0.5)
+    adv, ret = compute_gae(*(jnp.asarray(x, jnp.float32) for x in (rewards, values, next_values, dones, truncs)),
+                           gamma=0.99, lam=0.95)
+    ref_adv, ref_ret = numpy_gae(rewards, values, next_values, dones, truncs, 0.99, 0.95)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, ref_ret, rtol=1e-5, atol=1e-5)
+
+
+def test_gae_single_step_by_hand():
+    # one env, two steps, no dones: delta1 = 1 + 0.5*2 - 1 = 1; delta0 = 0 + 0.5*1 - 0 = 0.5
+    # adv1 = 1, adv0 = 0.5 + 0.5*0.5*1 = 0.75
+    adv, _ = compute_gae(jnp.array([[0.0], [1.0]]), jnp.array([[0.0], [1.0]]), jnp.array([[1.0], [2.0]]),
+                         jnp.zeros((2, 1)), jnp.zeros((2, 1)), gamma=0.5, lam=0.5)
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], [0.75, 1.0], rtol=1e-6)
+
+
+# -- PPO loss -----------------------------------------------------------------------------------
+class _ConstantNets:
+    """Mean action 0 and value 0 for every observation: the loss's arithmetic alone is tested."""
+
+    def mean(self, params, obs):
+        return jnp.zeros((obs.shape[0], 1))
+
+    def value_fn(self, params, obs):
+        return jnp.zeros((obs.shape[0],))
+
+
+class _Params:
+    log_std = jnp.zeros((1,))
+
+
+def test_ppo_loss_hand_computed():
+    # new log-probs under N(0, 1) squashed: u=0 -> -0.5 ln(2 pi); u=1 -> -0.5 - 0.5 ln(2 pi) - ln(1 - tanh(1)^2)
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    new = np.array([-half_log_2pi, -0.5 - half_log_2pi - math.log(1 - math.tanh(1.0) ** 2)])
+    ratios = np.array([1.5, 0.5])
+    batch = Batch(obs=jnp.zeros((2, 3)), u=jnp.array([[0.0], [1.0]]), log_prob=jnp.asarray(new - np.log(ratios)),
+                  advantage=jnp.array([1.0, -1.0]), target=jnp.array([1.0, 3.0]))
+    total, parts = ppo_loss(_Params(), _ConstantNets(), batch, clip_eps=0.2, vf_coef=0.5, ent_coef=0.01,
+                            normalize_advantage=False)
+    # surrogates: min(1.5, 1.2) = 1.2 and min(-0.5, -0.8) = -0.8 -> policy loss -(0.4 / 2) = -0.2
+    assert float(parts["loss/policy"]) == pytest.approx(-0.2, abs=1e-5)
+    assert float(parts["loss/value"]) == pytest.approx(0.5 * (1 + 9) / 2, abs=1e-5)
+    entropy = 0.5 * (math.log(2 * math.pi) + 1)
+    assert float(parts["loss/entropy"]) == pytest.approx(entropy, abs=1e-5)
+    assert float(total) == pytest.approx(-0.2 + 0.5 * 2.5 - 0.01 * entropy, abs=1e-5)
+    assert float(parts["loss/clip_frac"]) == pytest.approx(1.0)
+
+
+def test_squashed_log_prob_matches_numerical_density():
+    # a = tanh(u), u ~ N(m, s): P(a < A) = Phi((atanh A - m) / s); differentiate numerically.
+    m, s = 0.3, 0.7
+
+    def cdf(a):
+        return 0.5 * (1 + math.erf((math.atanh(a) - m) / (s * math.sqrt(2))))
+
+    for a in (-0.9, -0.3, 0.0, 0.5, 0.95):
+        h = 1e-5
+        density = (cdf(a + h) - cdf(a - h)) / (2 * h)
+        u = jnp.array([math.atanh(a)])
+        ours = float(jnp.exp(squashed_log_prob(u, jnp.array([m]), jnp.log(jnp.array([s])))))
+        assert ours == pytest.approx(density, rel=1e-3)
+
+
+# -- the fused step -------------------------------------------------------------------------------
+TINY = dataclasses.replace(PRESETS["smoke"], num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=1,
+                           iterations_per_chunk=2, hidden=(32, 32))
+
+
+@pytest.fixture(scope="module")
+def tiny_chunk():
+    env = make_env(max_episode_steps=TINY.max_episode_steps)
+    return env, make_train_chunk(TINY, env)
+
+
+def test_same_seed_same_parameters(tiny_chunk):
+    env, chunk = tiny_chunk
+    a, _ = chunk(init_train_state(TINY, env))
+    b, _ = chunk(init_train_state(TINY, env))
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    c, _ = chunk(init_train_state(dataclasses.replace(TINY, seed=1), env))
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(c.params)))
+
+
+def test_compiles_once_across_iterations_and_promotions(tiny_chunk):
+    env, chunk = tiny_chunk
+    ts = init_train_state(TINY, env)
+    ts, _ = chunk(ts)
+    size = chunk._cache_size()
+    # A full window of successes: the next curriculum update promotes to stage 1.
+    cur = ts.curriculum
+    ts = ts.replace(curriculum=cur.replace(window=jnp.ones_like(cur.window), window_count=jnp.asarray(10**6, jnp.int32)))
+    ts, m = chunk(ts)
+    assert int(ts.curriculum.stage) == 1
+    assert int(ts.env_state.info["stage"][0]) == 1  # the stage reaches the env as data
+    for _ in range(2):
+        ts, m = chunk(ts)
+    assert chunk._cache_size() == size
+    assert np.all(np.isfinite(np.asarray(m["loss/total"])))
+
+
+def test_tiny_training_improves_gates_passed():
+    """One gate 3 m ahead with a wide aperture: a short run must learn to fly through it."""
+    easy = StageConfig(n_gates=1, layout="straight", spacing=3.0, gate_size=2.0, pos_noise_xy=0.0,
+                       pos_noise_z=0.0, yaw_noise_deg=0.0, start_noise_m=0.05,
+                       gate_time_budget_entry=150, gate_time_budget_target=150)
+    cfg = dataclasses.replace(PRESETS["smoke"], num_envs=128, unroll_length=16, num_minibatches=4, update_epochs=4,
+                              learning_rate=1e-3, hidden=(64, 64), iterations_per_chunk=10, init_log_std=-1.2,
+                              max_episode_steps=200)
+    env = make_env(stages=(easy,), max_episode_steps=200)
+    chunk = make_train_chunk(cfg, env)
+    ts = init_train_state(cfg, env)
+    history = []
+    for _ in range(12):
+        ts, m = chunk(ts)
+        history.append(float(np.mean(m["episode/gates_passed"])))
+    first, last = np.mean(history[:2]), np.mean(history[-2:])
+    assert last > first + 0.3, history
+    assert last > 0.6, history
+
+
+# -- the command --------------------------------------------------------------------------------
+@pytest.mark.parametrize("args, field", [
+    (["--num-envs", "-3"], "num_envs"),
+    (["--total-steps", "-1"], "total_steps"),
+    (["--num-envs", "10", "--unroll-length", "3", "--num-minibatches", "7"], "num_minibatches"),
+    (["--gamma", "abc"], "gamma"),
+    (["--preset", "nope"], "preset"),
+    (["--no-such-field", "1"], "no-such-field"),
+])
+def test_cli_bad_values_exit_2_naming_the_field(args, field, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "icarus_jax.train", "--out", str(tmp_path / "r"), *args],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    lines = [line for line in out.stderr.splitlines() if line.startswith("error")]
+    assert len(lines) == 1 and field in lines[0], out.stderr
+    assert "Traceback" not in out.stderr
