@@ -1,0 +1,175 @@
+"""`python -m icarus_jax.eval`: score a checkpoint, the shipped policy or the scripted pilot.
+
+    python -m icarus_jax.eval runs/my_run                 # a run directory or a checkpoint
+    python -m icarus_jax.eval --pretrained                # the policy shipped in the package
+    python -m icarus_jax.eval --pilot scripted --plot out/alpha.png --video out/alpha.mp4
+
+Prints the KPI table and grade. Bad input gets one line on stderr and exit status 2. Checkpoints
+load through `icarus_jax.checkpoint.load_policy(path) -> (policy_fn, params, meta)`, imported only
+when a checkpoint is scored. JAX and MuJoCo are imported after MuJoCo's headless OpenGL backend
+has been chosen, so `--video` works without a display.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.resources
+import importlib.util
+import os
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any, NoReturn
+
+PROG = "python -m icarus_jax.eval"
+
+
+class CliError(Exception):
+    """Bad input or an unusable environment: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line instead of usage + message
+        raise CliError(f"{message} (see --help)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Score a policy on the Track Alpha benchmark "
+                "(100 fixed seeds, one compiled vmapped rollout) and print its KPIs and grade.")
+    p.add_argument("target", nargs="?", metavar="RUN_OR_CHECKPOINT",
+                   help="a training run directory or a checkpoint to score")
+    p.add_argument("--pilot", choices=("scripted",), help="score the scripted reference pilot")
+    p.add_argument("--pretrained", action="store_true", help="score the policy shipped in the package")
+    p.add_argument("--episodes", type=int, default=None, help="episodes (default 100, seeds 42 + i)")
+    p.add_argument("--course", choices=("track_alpha", "random"), default="track_alpha",
+                   help="track_alpha (the benchmark) or random (held-out 10-gate courses of the last stage)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="control steps per episode (default 2000; fewer is not the benchmark)")
+    p.add_argument("--json", metavar="PATH", help="write the versioned results JSON here")
+    p.add_argument("--trajectories", metavar="PATH",
+                   help="write every episode's positions per step, gates and outcomes (.npz)")
+    p.add_argument("--plot", metavar="PATH",
+                   help="trajectory plot (top and side view); the per-gate chart goes to PATH_gates")
+    p.add_argument("--video", metavar="PATH", help="render one episode with MuJoCo (.mp4 or .gif)")
+    p.add_argument("--video-episode", type=int, default=None,
+                   help="episode the video shows (default: the first completed one)")
+    p.add_argument("--camera", choices=("chase", "top"), default="chase", help="video camera")
+    return p
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    sources = [args.target is not None, args.pilot is not None, args.pretrained]
+    if sum(sources) != 1:
+        raise CliError("give exactly one of RUN_OR_CHECKPOINT, --pilot scripted or --pretrained")
+    if args.episodes is not None and args.episodes < 1:
+        raise CliError(f"--episodes {args.episodes}: must be >= 1")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise CliError(f"--max-steps {args.max_steps}: must be >= 1")
+    if args.target is not None and not os.path.exists(args.target):
+        raise CliError(f"{args.target}: no such run directory or checkpoint")
+    if args.video is not None:
+        ext = os.path.splitext(args.video)[1].lower()
+        if ext not in (".mp4", ".gif"):
+            raise CliError(f"--video {args.video}: must end in .mp4 or .gif")
+        if ext == ".mp4" and not (importlib.util.find_spec("imageio_ffmpeg") or importlib.util.find_spec("av")):
+            raise CliError(f"--video {args.video}: writing MP4 needs imageio-ffmpeg "
+                           "(pip install imageio-ffmpeg), or use a .gif path")
+    episodes = 100 if args.episodes is None else args.episodes
+    if args.video_episode is not None and not 0 <= args.video_episode < episodes:
+        raise CliError(f"--video-episode {args.video_episode}: must be in [0, {episodes - 1}]")
+    if args.trajectories is not None and not args.trajectories.endswith(".npz"):
+        raise CliError(f"--trajectories {args.trajectories}: must end in .npz")
+
+
+def _pretrained_path() -> str:
+    """Where the shipped policy lives: the checkpoint module's say, else icarus_jax/pretrained."""
+    checkpoint = _checkpoint_module()
+    finder = getattr(checkpoint, "pretrained_path", None)
+    path = os.fspath(finder()) if callable(finder) else str(importlib.resources.files("icarus_jax") / "pretrained")
+    if not os.path.exists(path):
+        raise CliError(f"no pretrained policy in this install (looked for {path})")
+    return path
+
+
+def _checkpoint_module():
+    try:
+        return importlib.import_module("icarus_jax.checkpoint")
+    except ImportError as err:
+        raise CliError(f"cannot load checkpoints: icarus_jax.checkpoint is not importable ({err})") from err
+
+
+def _load_policy(path: str) -> tuple[Any, Any, Mapping[str, Any]]:
+    loader = getattr(_checkpoint_module(), "load_policy", None)
+    if loader is None:
+        raise CliError("cannot load checkpoints: icarus_jax.checkpoint has no load_policy")
+    try:
+        policy_fn, params, meta = loader(path)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CliError(f"{path}: cannot load a policy ({type(err).__name__}: {err})") from err
+    return policy_fn, params, meta if isinstance(meta, Mapping) else {}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The CLI; returns the exit status."""
+    try:
+        return _run(build_parser().parse_args(argv))
+    except CliError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    _check_args(args)
+    # Choose the headless GL backend before anything imports MuJoCo (JAX envs do).
+    from icarus_jax.eval.video import configure_headless_gl
+    configure_headless_gl()
+
+    from icarus_jax.eval import harness
+
+    if args.pilot == "scripted":
+        from icarus_jax.eval.pilot import as_arrays, gains_for_course, scripted_policy
+        gains = gains_for_course(args.course)
+        policy_fn, params, checkpoint = scripted_policy, as_arrays(gains), None
+        config: Any = {"policy": "scripted_pilot", "gains": dataclasses.asdict(gains)}
+        label, action_mode = "scripted pilot", "ctbr"
+    else:
+        checkpoint = _pretrained_path() if args.pretrained else args.target
+        policy_fn, params, meta = _load_policy(checkpoint)
+        config = meta.get("config")
+        label = f"pretrained policy ({checkpoint})" if args.pretrained else checkpoint
+        # A policy is scored through the action interface it was trained with.
+        action_mode = config.get("action_mode", "ctbr") if isinstance(config, Mapping) else "ctbr"
+
+    record = any(x is not None for x in (args.trajectories, args.plot, args.video))
+    t0 = time.perf_counter()
+    try:
+        result = harness.evaluate(
+            policy_fn, params, episodes=args.episodes or harness.N_EPISODES_DEFAULT, course=args.course,
+            max_steps=args.max_steps or harness.MAX_STEPS, action_mode=action_mode, trajectories=record)
+    except ValueError as err:
+        raise CliError(str(err)) from err
+    wall = time.perf_counter() - t0
+    print(f"policy: {label}")
+    print(harness.kpi_table(result))
+    print(f"evaluated in {wall:.1f} s (compile {result.timing['compile_s']:.1f} s, "
+          f"run {result.timing['run_s']:.1f} s)")
+
+    try:
+        if args.json:
+            print(f"wrote {harness.write_results(result, args.json, checkpoint=checkpoint, config=config)}")
+        if args.trajectories:
+            print(f"wrote {harness.write_trajectories(result, args.trajectories)}")
+        if args.plot:
+            from icarus_jax.eval.plots import companion_path, plot_gate_reach, plot_trajectories
+            print(f"wrote {plot_trajectories(result, args.plot)}")
+            print(f"wrote {plot_gate_reach(result, companion_path(args.plot, 'gates'))}")
+        if args.video:
+            from icarus_jax.eval import video
+            index = video.pick_episode(result.episodes) if args.video_episode is None else args.video_episode
+            arrays = video.episode_arrays(result.trajectories, result.episodes, index)
+            video.write_episode_video(**arrays, path=args.video, dt_s=result.dt_s, camera=args.camera)
+            print(f"wrote {args.video} (episode {index}, seed {result.episodes['seed'][index]})")
+    except (OSError, ValueError, RuntimeError) as err:
+        raise CliError(str(err)) from err
+    return 0
