@@ -119,9 +119,10 @@ def build_gates(stage: StageTable, key: jax.Array) -> Course:
     start_pos = start_pos + jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0) * stage.start_noise_m
     start_pos = start_pos.at[2].set(jnp.maximum(start_pos[2], MIN_GATE_Z_M))
     to_first = pos[0] - start_pos
-    start_yaw = jnp.arctan2(to_first[1], to_first[0])
+    # Facing gate 1; on a circle, along the circle as Track Alpha starts (9 degrees off gate 1 for
+    # 10 gates), so that a circle stage with Track Alpha's numbers draws exactly Track Alpha.
+    start_yaw = jnp.where(is_circle, c_start_yaw, jnp.arctan2(to_first[1], to_first[0]))
     start_yaw = start_yaw + jax.random.uniform(k_head, (), minval=-1.0, maxval=1.0) * stage.heading_noise_rad
-    del c_start_yaw  # the circle's start heading is the direction to gate 0 up to its curvature
     return _finish(pos, yaw, size, n, start_pos, start_yaw)
 
 
