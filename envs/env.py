@@ -12,7 +12,10 @@ What `State.info` holds:
   `episode_steps`, `episode_return`, `jerk_mean`, `jerk_max`, `episode_stage`, `truncation`
   (Brax's name for a time limit: the value bootstraps) and `final_obs` (the observation before
   the reset, for bootstrapping);
-- `race`: the env's own live state (`RaceState`) of the episode now running.
+- `race`: the env's own live state (`RaceState`) of the episode now running;
+- Brax's own names, which `brax.training.agents.ppo.train` and its evaluator read when the env is
+  wrapped in `VmapWrapper` only: `steps` (episode steps, float), `episode_done` and
+  `episode_metrics` (`sum_reward`, `length`).
 """
 
 from __future__ import annotations
@@ -110,6 +113,8 @@ class RacingEnv(Env):
             "episode_steps": jnp.zeros((), jnp.int32), "episode_return": zero_f,
             "jerk_mean": zero_f, "jerk_max": zero_f, "episode_stage": stage,
             "truncation": zero_f, "final_obs": obs,
+            "steps": zero_f, "episode_done": zero_f,
+            "episode_metrics": {"sum_reward": zero_f, "length": zero_f},
         }
         metrics = {f"reward/{k}": zero_f for k in REWARD_TERMS}
         return State(pipeline_state=data, obs=obs, reward=zero_f, done=zero_f, metrics=metrics, info=info)
@@ -154,7 +159,9 @@ class RacingEnv(Env):
         data = self._data0.replace(
             qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel),
             mocap_pos=course.pos, mocap_quat=jax.vmap(yaw_to_quat)(course.yaw))
-        hover = jnp.full((4,), self.params.hover_motor_thrust_n)
+        # float32, not a weak Python-float type: the state must keep one aval through `step`, or
+        # a jitted step fed its own output traces and compiles a second time.
+        hover = jnp.full((4,), self.params.hover_motor_thrust_n, jnp.float32)
         zeros4 = jnp.zeros((4,))
         race = RaceState(
             course=course, episode_stage=stage, motor_thrust=hover, wind_mean=wind_mean,
@@ -257,10 +264,13 @@ class RacingEnv(Env):
         info = {
             "gates_passed": gates_passed, "next_gate": jnp.minimum(gates_passed, course.n_gates - 1),
             "n_gates": course.n_gates, "crashed": crashed, "timed_out": timed_out,
-            "lap_complete": lap_complete, "success": success, "episode_time_s": steps * dt,
+            "lap_complete": lap_complete, "success": success,
+            "episode_time_s": (steps * dt).astype(jnp.float32),
             "episode_steps": steps, "episode_return": race.episode_return, "jerk_mean": jerk.mean,
             "jerk_max": jerk.peak, "episode_stage": race.episode_stage,
             "truncation": timed_out.astype(jnp.float32),
+            "steps": steps.astype(jnp.float32), "episode_done": done.astype(jnp.float32),
+            "episode_metrics": {"sum_reward": race.episode_return, "length": steps.astype(jnp.float32)},
         }
         return data, race, obs, reward, done, info, terms
 
