@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from icarus_jax.envs.rewards import ScheduledParams
@@ -34,7 +35,9 @@ class CurriculumState:
 
 def init_curriculum(table: StageTable, start_stage: int = 0) -> CurriculumState:
     """A curriculum at `start_stage` with an empty window sized for the largest stage window."""
-    max_window = int(jnp.max(table.promotion_window))
+    # numpy, not jnp: the window size is a shape, and a jnp reduction of the (concrete, closed
+    # over) table would be a tracer when init runs inside a jitted `init`/`train` function.
+    max_window = int(np.max(np.asarray(table.promotion_window)))
     zero = jnp.zeros((), jnp.int32)
     return CurriculumState(
         stage=jnp.asarray(start_stage, jnp.int32), window=jnp.zeros((max_window,), jnp.float32),
@@ -78,21 +81,30 @@ def scheduled_params(table: StageTable, stage: jax.Array, progress: jax.Array) -
 
 
 def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array,
-                      success: jax.Array) -> CurriculumState:
+                      success: jax.Array, episode_stage: jax.Array | None = None) -> CurriculumState:
     """Record the outcomes of the envs that finished this step (`done`, `success`: (B,) bool),
     then promote if the full window reaches the stage's threshold. On promotion the window and
-    the speed scheduler start over."""
+    the speed scheduler start over.
+
+    `episode_stage` (B,), the stage each finished episode was drawn for (`info["episode_stage"]`),
+    keeps episodes that started before a promotion out of the new stage's window. Without it, a
+    large batch fills the new window within a few steps with the old, easier stage's outcomes
+    and promotes again at once.
+    """
     w = window_size(state, table)
-    done = done.astype(bool)
+    finished = done.astype(bool)
+    n_finished = jnp.sum(finished.astype(jnp.int32))
+    n_success = jnp.sum((finished & success.astype(bool)).astype(jnp.int32))
+    done = finished if episode_stage is None else finished & (episode_stage == state.stage)
     k = jnp.sum(done.astype(jnp.int32))
     rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # order of each finisher among this step's
     keep = done & (rank >= k - w)  # only the last w finishers fit in the window
     slot = jnp.where(keep, (state.window_pos + rank) % w, state.window.shape[0])  # OOB = dropped
     window = state.window.at[slot].set(success.astype(jnp.float32), mode="drop")
-    n_success = jnp.sum((done & success.astype(bool)).astype(jnp.int32))
     state = state.replace(
         window=window, window_pos=(state.window_pos + k) % w, window_count=state.window_count + k,
-        episodes_total=state.episodes_total + k, successes_total=state.successes_total + n_success,
+        episodes_total=state.episodes_total + n_finished,
+        successes_total=state.successes_total + n_success,
         episodes_in_stage=state.episodes_in_stage + k)
     rate = success_rate(state, table)
     threshold = table.promotion_threshold[state.stage]

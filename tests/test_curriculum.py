@@ -1,0 +1,229 @@
+"""The curriculum as state: the jitted window and promotion logic against a plain-Python
+reference, promotion rules, and the speed scheduler's numbers from the seed."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from icarus_jax.envs.curriculum import (
+    init_curriculum, scheduled_params, scheduler_progress, success_rate, update_curriculum)
+from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig, stack_stages
+
+# The seed: "at 40% success in stage 1, lerp(250, 150, 0.43)": 0.43 = (0.4 - r0) / (0.8 - r0)
+# puts the scheduler's zero at a success rate r0 of about 0.1.
+R0 = 0.1
+
+# Small windows, so that one step can finish more envs than a window holds.
+STAGES = (
+    StageConfig(n_gates=3, promotion_window=5, promotion_threshold=0.6),
+    StageConfig(n_gates=5, promotion_window=7, promotion_threshold=0.8),
+    StageConfig(n_gates=10, promotion_window=4, promotion_threshold=0.7),
+)
+WINDOWS = [s.promotion_window for s in STAGES]
+THRESHOLDS = [s.promotion_threshold for s in STAGES]
+
+
+class ReferenceCurriculum:
+    """The rules in plain Python: a deque of the current stage's last `window` outcomes."""
+
+    def __init__(self, stage: int = 0, filter_stale: bool = False):
+        self.stage, self.filter_stale = stage, filter_stale
+        self.window = collections.deque(maxlen=WINDOWS[stage])
+        self.promotions = self.episodes = self.successes = 0
+        self.progress = 0.0
+
+    def rate(self) -> float:
+        return sum(self.window) / len(self.window) if self.window else 0.0
+
+    def update(self, done, success, episode_stage=None):
+        for i, (d, s) in enumerate(zip(done, success)):
+            if not d:
+                continue
+            self.episodes += 1
+            self.successes += int(s)
+            if self.filter_stale and episode_stage[i] != self.stage:
+                continue  # drawn for an earlier stage: not this stage's outcome
+            self.window.append(1.0 if s else 0.0)
+        full = len(self.window) == WINDOWS[self.stage]
+        threshold = THRESHOLDS[self.stage]
+        if full and self.rate() >= threshold - 1e-6 and self.stage < len(STAGES) - 1:
+            self.stage += 1
+            self.promotions += 1
+            self.window = collections.deque(maxlen=WINDOWS[self.stage])
+            self.progress = 0.0
+        else:
+            self.progress = min(max((self.rate() - R0) / (threshold - R0), 0.0), 1.0)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return stack_stages(STAGES)
+
+
+@pytest.fixture(scope="module")
+def run_stream(table):
+    """Jitted: a stream of (done, success, episode_stage) steps (T, B) through update_curriculum,
+    recording stage, window rate, scheduler progress and counters after every step."""
+
+    def run(done, success, episode_stage, filter_stale):
+        def body(state, x):
+            d, s, e = x
+            state = update_curriculum(state, table, d, s, e if filter_stale else None)
+            out = (state.stage, success_rate(state, table), state.speed_progress, state.promotions,
+                   state.episodes_total, state.successes_total)
+            return state, out
+        return jax.lax.scan(body, init_curriculum(table), (done, success, episode_stage))[1]
+
+    return jax.jit(run, static_argnums=3)
+
+
+def _random_stream(seed: int, n_steps: int = 300, n_envs: int = 12):
+    rng = np.random.default_rng(seed)
+    # Finishing probability changes along the stream: quiet steps, busy ones, and steps where
+    # every env finishes at once (12 > any window).
+    p_done = rng.choice([0.0, 0.1, 0.3, 1.0], size=(n_steps, 1), p=[0.2, 0.4, 0.25, 0.15])
+    done = rng.random((n_steps, n_envs)) < p_done
+    p_success = rng.uniform(0.5, 1.0)
+    success = rng.random((n_steps, n_envs)) < p_success  # also set for envs that did not finish
+    episode_stage = rng.integers(0, 3, (n_steps, n_envs))
+    return done, success, episode_stage
+
+
+@pytest.mark.parametrize("filter_stale", [False, True])
+def test_jitted_window_matches_python_reference(run_stream, filter_stale):
+    promotions_seen = 0
+    for seed in range(6):
+        done, success, episode_stage = _random_stream(seed)
+        if filter_stale:
+            # Make most finished episodes belong to the stage the reference is in, so the stream
+            # still promotes; the rest are stale.
+            episode_stage = np.where(np.random.default_rng(seed + 100).random(done.shape) < 0.8, -1,
+                                     episode_stage)
+        ref = ReferenceCurriculum(filter_stale=filter_stale)
+        expected = []
+        for d, s, e in zip(done, success, episode_stage):
+            e = np.where(e == -1, ref.stage, e)
+            ref.update(d, s, e)
+            expected.append((ref.stage, ref.rate(), ref.progress, ref.promotions, ref.episodes,
+                             ref.successes, e))
+        # The jitted run gets the same stage labels the reference saw.
+        labels = np.stack([x[6] for x in expected])
+        got = [np.asarray(x) for x in run_stream(jnp.asarray(done), jnp.asarray(success),
+                                                 jnp.asarray(labels), filter_stale)]
+        for t, want in enumerate(expected):
+            assert int(got[0][t]) == want[0], (seed, t)
+            assert float(got[1][t]) == pytest.approx(want[1], abs=1e-6), (seed, t)
+            assert float(got[2][t]) == pytest.approx(want[2], abs=1e-5), (seed, t)
+            assert (int(got[3][t]), int(got[4][t]), int(got[5][t])) == want[3:6], (seed, t)
+        promotions_seen += expected[-1][3]
+    assert promotions_seen >= 6  # the streams do exercise promotion, not just the window
+
+
+def _step(state, table, outcomes):
+    outcomes = np.asarray(outcomes, bool)
+    return update_curriculum(state, table, jnp.ones(len(outcomes), bool), jnp.asarray(outcomes))
+
+
+def test_promotion_only_when_window_is_full(table):
+    state = init_curriculum(table)
+    for i in range(4):  # 4 successes in a 5-slot window: rate 1.0 but not full
+        state = _step(state, table, [True])
+        assert int(state.stage) == 0, i
+        assert float(success_rate(state, table)) == 1.0
+    state = _step(state, table, [True])
+    assert int(state.stage) == 1 and int(state.promotions) == 1
+    # The window and the speed scheduler start over in the new stage.
+    assert float(success_rate(state, table)) == 0.0
+    assert int(state.window_count) == 0 and int(state.episodes_in_stage) == 0
+    assert float(state.speed_progress) == 0.0
+    assert int(state.episodes_total) == 5
+
+
+def test_promotion_at_the_threshold_not_below(table):
+    # Stage 0: window 5, threshold 0.6 -> 3 of 5 promotes, 2 of 5 does not.
+    below = _step(init_curriculum(table), table, [True, True, False, False, False])
+    assert int(below.stage) == 0
+    at = _step(init_curriculum(table), table, [True, False, True, False, True])
+    assert int(at.stage) == 1
+    # Only the last `window` of many finishers count: 3 failures then 5 successes in one step.
+    many = _step(init_curriculum(table), table, [False] * 3 + [True] * 5)
+    assert int(many.stage) == 1 and int(many.episodes_total) == 8
+
+
+def test_no_promotion_past_the_last_stage(table):
+    state = init_curriculum(table, start_stage=2)
+    for _ in range(5):
+        state = _step(state, table, [True] * 6)
+    assert int(state.stage) == 2 and int(state.promotions) == 0
+    assert float(success_rate(state, table)) == 1.0
+    assert float(state.speed_progress) == 1.0  # the scheduler tops out at the target values
+
+
+def test_stale_outcomes_do_not_fill_the_new_stage_window(table):
+    # Promote to stage 1, then 7 stage-0 episodes finish: they must not count for stage 1.
+    state = _step(init_curriculum(table), table, [True] * 5)
+    assert int(state.stage) == 1
+    stale = update_curriculum(state, table, jnp.ones(7, bool), jnp.ones(7, bool),
+                              episode_stage=jnp.zeros(7, jnp.int32))
+    assert int(stale.stage) == 1 and int(stale.window_count) == 0
+    assert int(stale.episodes_total) == 12  # still counted as episodes
+    fresh = update_curriculum(state, table, jnp.ones(7, bool), jnp.ones(7, bool),
+                              episode_stage=jnp.ones(7, jnp.int32))
+    assert int(fresh.stage) == 2
+
+
+def test_default_stages_promotion_rules_are_the_seeds():
+    assert [s.n_gates for s in DEFAULT_STAGES] == [3, 5, 10]
+    assert [s.promotion_threshold for s in DEFAULT_STAGES] == [0.8, 0.8, 0.7]
+    assert [s.promotion_window for s in DEFAULT_STAGES] == [100, 100, 100]
+
+
+def test_speed_scheduler_seed_example_at_40_percent_in_stage_1():
+    table = stack_stages(DEFAULT_STAGES)
+    stage = jnp.int32(1)
+    progress = scheduler_progress(jnp.float32(0.4), table.promotion_threshold[stage])
+    assert float(progress) == pytest.approx(0.43, abs=0.005)
+    p = scheduled_params(table, stage, progress)
+    assert float(p.gate_time_budget) == pytest.approx(207.0, abs=1.0)  # lerp(250, 150, 0.43)
+    assert float(p.w_vel_align) == pytest.approx(0.53, abs=0.005)  # lerp(0.4, 0.7, 0.43)
+    # Entry values at progress 0, targets at 1.
+    entry, target = scheduled_params(table, stage, 0.0), scheduled_params(table, stage, 1.0)
+    assert float(entry.gate_time_budget) == 250.0 and float(target.gate_time_budget) == 150.0
+    assert float(entry.w_vel_align) == pytest.approx(0.4) and float(target.w_vel_align) == pytest.approx(0.7)
+    # The speed terms reach the seed's SPEED_STAGE_CONFIGS for stage 1 at the target.
+    assert float(target.w_forward_speed) == pytest.approx(0.5)
+    assert float(target.target_speed) == pytest.approx(7.5)
+    assert float(target.w_lateral_drift) == pytest.approx(0.3)
+    assert float(target.min_forward_speed) == pytest.approx(0.8)
+
+
+def test_speed_scheduler_follows_the_window_and_resets_on_promotion():
+    table = stack_stages(DEFAULT_STAGES)
+    state = init_curriculum(table, start_stage=1)
+    outcomes = np.zeros(100, bool)
+    outcomes[np.random.default_rng(0).permutation(100)[:40]] = True  # 40% over a full window
+    state = _step(state, table, outcomes)
+    assert int(state.stage) == 1
+    p = scheduled_params(table, state.stage, state.speed_progress)
+    assert float(p.gate_time_budget) == pytest.approx(207.0, abs=1.0)
+    assert float(p.w_vel_align) == pytest.approx(0.53, abs=0.005)
+    # 80 successes in the next 100: promoted to stage 2, scheduler back at stage 2's entry values.
+    state = _step(state, table, np.arange(100) < 80)
+    assert int(state.stage) == 2 and float(state.speed_progress) == 0.0
+    p = scheduled_params(table, state.stage, state.speed_progress)
+    s2 = DEFAULT_STAGES[2]
+    assert float(p.gate_time_budget) == pytest.approx(s2.gate_time_budget_entry)
+    assert float(p.w_vel_align) == pytest.approx(s2.w_vel_align_entry)
+
+
+def test_stage_configs_validate_their_fields():
+    with pytest.raises(ValueError, match="n_gates"):
+        stack_stages((dataclasses.replace(DEFAULT_STAGES[0], n_gates=11),))
+    with pytest.raises(ValueError, match="promotion_threshold"):
+        stack_stages((dataclasses.replace(DEFAULT_STAGES[0], promotion_threshold=1.5),))
