@@ -95,8 +95,13 @@ GATE_DEPTH_M = 0.05
 FLOOR_CLEARANCE_M = 0.05
 
 
-def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 1.2) -> str:
-    """The MJCF text: drone, MAX_GATES mocap gates (render-only geometry) and a floor."""
+def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 1.2, visual: bool = True) -> str:
+    """The MJCF text: drone, MAX_GATES mocap gates and a floor.
+
+    Geoms only draw (contacts are off; gates and floor are decided geometrically), so the
+    physics model is built with `visual=False`: the same bodies, joint, mocap slots and
+    actuators, no geoms. That spares MJX the pose of ~50 geoms at every physics substep, and
+    the render model's qpos/mocap layout stays identical."""
     xy, sign = params.rotor_layout()
     ixx, iyy, izz = params.inertia_kgm2
     km = params.yaw_torque_per_thrust_m
@@ -127,10 +132,10 @@ def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 
         geoms = "".join(
             f'<geom type="box" pos="{x} {y} {z}" size="{sx} {sy} {sz}" rgba="1 0.45 0 1"/>'
             for x, y, z, sx, sy, sz in bars
-        )
+        ) if visual else ""
         gates.append(f'    <body name="gate{g}" mocap="true" pos="0 0 -10">{geoms}</body>')
     gates_xml = "\n".join(gates)
-    return f"""<mujoco model="icarus_racing_quad">
+    text = f"""<mujoco model="icarus_racing_quad">
   <option timestep="{params.physics_dt_s}" integrator="Euler" jacobian="sparse" gravity="0 0 -{GRAVITY_MPS2}">
     <flag contact="disable" constraint="disable"/>
   </option>
@@ -160,17 +165,20 @@ def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 
 {motors}
   </actuator>
 </mujoco>"""
+    if not visual:
+        text = "\n".join(line for line in text.splitlines() if not line.strip().startswith("<geom"))
+    return text
 
 
 @functools.lru_cache(maxsize=8)
-def mj_model(params: DroneParams = DroneParams()) -> mujoco.MjModel:
-    """The compiled MuJoCo model (host side; used for rendering and to build the MJX model)."""
-    return mujoco.MjModel.from_xml_string(build_mjcf(params))
+def mj_model(params: DroneParams = DroneParams(), visual: bool = True) -> mujoco.MjModel:
+    """The compiled MuJoCo model (host side). `visual=True` (rendering) has every geom."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(params, visual=visual))
 
 
 def mjx_model(params: DroneParams = DroneParams()) -> mjx.Model:
-    """The model on the default device (`mjx.put_model`), built once per env."""
-    return mjx.put_model(mj_model(params))
+    """The physics model on the default device (`mjx.put_model`, no geoms), built once per env."""
+    return mjx.put_model(mj_model(params, visual=False))
 
 
 @struct.dataclass

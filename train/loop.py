@@ -145,7 +145,7 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, sho
                 compile_s = time.monotonic() - t0
             healthy = np.asarray(metrics["health/finite"])
             if not np.all(healthy > 0):
-                bad = int(ts.iteration) + int(np.argmin(healthy)) + 1
+                bad = chunks_done * chunk_len + int(np.argmin(healthy)) + 1
                 metrics_log.close()
                 raise TrainingDiverged(
                     f"non-finite loss or parameters in the chunk ending at iteration {bad}; the last good "

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from icarus_jax.train.networks import Networks, Params, gaussian_entropy, squashed_log_prob
+from icarus_jax.train.networks import Networks, Params, bounded_log_std, gaussian_entropy, squashed_log_prob
 
 
 @struct.dataclass
@@ -22,9 +22,10 @@ class Batch:
 
 def ppo_loss(params: Params, nets: Networks, batch: Batch, *, clip_eps: float, vf_coef: float,
              ent_coef: float, normalize_advantage: bool) -> tuple[jax.Array, dict]:
-    """Total loss and its parts."""
+    """Total loss and its parts (the entropy is the pre-squash Gaussian's; its std is bounded)."""
     mean = nets.mean(params, batch.obs)
-    log_prob = squashed_log_prob(batch.u, mean, params.log_std)
+    log_std = bounded_log_std(params)
+    log_prob = squashed_log_prob(batch.u, mean, log_std)
     ratio = jnp.exp(log_prob - batch.log_prob)
     adv = batch.advantage
     if normalize_advantage:
@@ -33,7 +34,7 @@ def ppo_loss(params: Params, nets: Networks, batch: Batch, *, clip_eps: float, v
     policy_loss = -jnp.mean(surrogate)
     value = nets.value_fn(params, batch.obs)
     value_loss = 0.5 * jnp.mean((batch.target - value) ** 2)
-    entropy = gaussian_entropy(params.log_std)
+    entropy = gaussian_entropy(log_std)
     total = policy_loss + vf_coef * value_loss - ent_coef * entropy
     approx_kl = jnp.mean((ratio - 1.0) - (log_prob - batch.log_prob))
     clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32))

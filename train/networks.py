@@ -14,6 +14,14 @@ import jax.numpy as jnp
 from flax import struct
 
 LOG_2PI = jnp.log(2.0 * jnp.pi)
+# Pre-squash std bounds. A Gaussian entropy bonus keeps growing the std once the squash saturates
+# (seen on a GPU run: std 0.6 -> 1500 in 500M steps), turning the policy into random bang-bang
+# whose mean no longer says what it does; past std 1 more spread only saturates the action.
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 0.0
+
+
+def bounded_log_std(params: "Params") -> jax.Array:
+    return jnp.clip(params.log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
 class MLP(nn.Module):
@@ -79,15 +87,16 @@ def squashed_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.
 
 
 def gaussian_entropy(log_std: jax.Array) -> jax.Array:
-    """Entropy of the pre-squash Gaussian (the squash's correction depends on the sample)."""
+    """Entropy of the pre-squash Gaussian."""
     return jnp.sum(log_std + 0.5 * (LOG_2PI + 1.0), axis=-1)
 
 
 def sample_action(nets: Networks, params: Params, obs: jax.Array, key: jax.Array):
     """Stochastic action for rollouts: returns (action, u, log_prob)."""
     mean = nets.mean(params, obs)
-    u = mean + jnp.exp(params.log_std) * jax.random.normal(key, mean.shape)
-    return jnp.tanh(u), u, squashed_log_prob(u, mean, params.log_std)
+    log_std = bounded_log_std(params)
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return jnp.tanh(u), u, squashed_log_prob(u, mean, log_std)
 
 
 def make_policy_fn(nets: Networks) -> Callable[[Params, jax.Array], jax.Array]:

@@ -22,7 +22,7 @@ from icarus_jax.envs.curriculum import CurriculumState, init_curriculum, success
 from icarus_jax.envs.env import RacingEnv, set_curriculum
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
-from icarus_jax.train.networks import Networks, Params, make_networks, sample_action
+from icarus_jax.train.networks import Networks, Params, bounded_log_std, make_networks, sample_action
 
 
 DATA_AXIS = "data"
@@ -57,6 +57,7 @@ class Transition:
     episode_return: jax.Array
     episode_steps: jax.Array
     jerk_mean: jax.Array
+    episode_stage: jax.Array
     terms: dict
 
 
@@ -124,7 +125,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
             success=info["success"], crashed=info["crashed"], timed_out=info["timed_out"],
             gates_passed=info["gates_passed"], n_gates=info["n_gates"],
             episode_return=info["episode_return"], episode_steps=info["episode_steps"],
-            jerk_mean=info["jerk_mean"], terms=nxt.metrics)
+            jerk_mean=info["jerk_mean"], episode_stage=info["episode_stage"], terms=nxt.metrics)
         return (nxt, params, key), tr
 
     def sgd_epoch(carry, _):
@@ -157,10 +158,10 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
 
         # Episode outcomes, in time order, drive the curriculum and the speed scheduler.
         def curriculum_step(c, xs):
-            done, success = xs
-            return update_curriculum(c, table, done > 0, success), None
+            done, success, stage = xs
+            return update_curriculum(c, table, done > 0, success, episode_stage=stage), None
 
-        cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, tr.success))
+        cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, tr.success, tr.episode_stage))
 
         next_values = nets.value_fn(ts.params, tr.final_obs)
         advantages, targets = compute_gae(tr.reward, tr.value, next_values, tr.done, tr.truncation,
@@ -188,7 +189,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
             "curriculum/success_rate": success_rate(cur, table),
             "curriculum/speed_progress": cur.speed_progress,
             "curriculum/promotions": cur.promotions.astype(jnp.float32),
-            "policy/std": jnp.mean(jnp.exp(params.log_std)),
+            "policy/std": jnp.mean(jnp.exp(bounded_log_std(params))),
             "value/mean": jnp.mean(tr.value),
         })
         metrics.update({k: jnp.mean(v) for k, v in tr.terms.items()})

@@ -1,0 +1,182 @@
+"""Checkpoints, exact resume and failure handling: nothing paid for is lost, nothing bad passes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer, load_policy
+from icarus_jax.config import PRESETS
+from icarus_jax.train.loop import TrainingDiverged, env_for, train
+from icarus_jax.train.step import init_train_state
+
+# Small enough to compile and run in seconds on a 2-core CPU; 2 iterations per chunk.
+RESUME_CFG = dataclasses.replace(PRESETS["smoke"], num_envs=16, unroll_length=8, num_minibatches=2,
+                                 update_epochs=1, hidden=(32, 32), iterations_per_chunk=2,
+                                 checkpoint_every_chunks=1, eval_every_chunks=0)
+
+
+def _params(run_dir: Path):
+    env = env_for(RESUME_CFG)
+    template = init_train_state(RESUME_CFG, env)
+    ckpt = TrainCheckpointer(run_dir)
+    ts, it = ckpt.restore(template)
+    ckpt.close()
+    return ts, it
+
+
+def test_resume_is_exact(tmp_path):
+    steps = RESUME_CFG.steps_per_iteration
+    # One run of 4 iterations...
+    full = dataclasses.replace(RESUME_CFG, total_steps=4 * steps)
+    train(full, tmp_path / "full", show_progress=False)
+    # ...and one of 4 iterations stopped after 2, then resumed: the config says 4 iterations, the
+    # stop is simulated by a run that only had 2 to do, whose config is then extended.
+    half = dataclasses.replace(RESUME_CFG, total_steps=2 * steps)
+    train(half, tmp_path / "half", show_progress=False)
+    cfg_path = tmp_path / "half" / "config.json"
+    cfg_path.write_text(json.dumps(full.to_json()))
+    train(full, tmp_path / "half", resume=True, show_progress=False)
+    a, it_a = _params(tmp_path / "full")
+    b, it_b = _params(tmp_path / "half")
+    assert it_a == it_b == 4
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # metrics of the resumed run continue the iteration count without gaps
+    its = [json.loads(line)["iteration"] for line in (tmp_path / "half" / "metrics.jsonl").read_text().splitlines()]
+    assert its == [1, 2, 3, 4]
+
+
+def test_diverged_training_stops_and_keeps_last_good_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    cfg = dataclasses.replace(RESUME_CFG, total_steps=2 * RESUME_CFG.steps_per_iteration)
+    train(cfg, run, show_progress=False)
+    good, it = _params(run)
+    bad = dataclasses.replace(cfg, total_steps=4 * cfg.steps_per_iteration, reward_scale=1e30)
+    (run / "config.json").write_text(json.dumps(bad.to_json()))
+    with pytest.raises(TrainingDiverged, match="non-finite"):
+        train(bad, run, resume=True, show_progress=False)
+    kept, it_kept = _params(run)
+    assert it_kept == it
+    for x, y in zip(jax.tree_util.tree_leaves(good.params), jax.tree_util.tree_leaves(kept.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_incompatible_checkpoint_is_refused(tmp_path):
+    run = tmp_path / "run"
+    cfg = dataclasses.replace(RESUME_CFG, total_steps=2 * RESUME_CFG.steps_per_iteration)
+    train(cfg, run, show_progress=False)
+    other = dataclasses.replace(cfg, hidden=(16, 16), total_steps=4 * cfg.steps_per_iteration)
+    (run / "config.json").write_text(json.dumps(other.to_json()))
+    with pytest.raises(CheckpointError, match="shape"):
+        train(other, run, resume=True, show_progress=False)
+
+
+# -- a real kill -9 in the middle of saving -----------------------------------------------------
+SAVER = r"""
+import sys, jax.numpy as jnp
+from icarus_jax.checkpoint import TrainCheckpointer
+ckpt = TrainCheckpointer(sys.argv[1], keep=2)
+for step in range(1, 1000):
+    state = {"a": jnp.full((256, 1024), float(step)), "b": jnp.full((64,), float(step))}
+    print("saving", step, flush=True)
+    ckpt.save(step, state)
+"""
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.05, 0.2])
+def test_kill_9_during_save_leaves_a_loadable_checkpoint(tmp_path, delay_s):
+    proc = subprocess.Popen([sys.executable, "-c", SAVER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith("saving 3"):
+                break
+        time.sleep(delay_s)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    template = {"a": jnp.zeros((256, 1024)), "b": jnp.zeros((64,))}
+    ckpt = TrainCheckpointer(tmp_path, keep=2)
+    state, step = ckpt.restore(template)
+    assert step >= 2
+    assert float(state["a"][0, 0]) == float(step) and float(state["b"][-1]) == float(step)
+
+
+# -- SIGTERM: finish the chunk, save, exit 0, say how to resume; then resume to the end ----------
+def test_sigterm_saves_and_resume_finishes(tmp_path):
+    run = tmp_path / "run"
+    args = ["--preset", "smoke", "--num-envs", "16", "--unroll-length", "8", "--num-minibatches", "2",
+            "--update-epochs", "1", "--hidden", "32,32", "--iterations-per-chunk", "2",
+            "--checkpoint-every-chunks", "1000", "--total-steps", str(16 * 8 * 200)]
+    proc = subprocess.Popen([sys.executable, "-m", "icarus_jax.train", "--out", str(run), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "steps |" in line:  # the first progress line: training is under way
+            proc.send_signal(signal.SIGTERM)
+            break
+    rest, _ = proc.communicate(timeout=300)
+    out = "".join(lines) + rest
+    assert proc.returncode == 0, out
+    assert "stopped by SIGTERM" in out and f"--resume {run}" in out
+    results = json.loads((run / "results.json").read_text())
+    assert results["status"] == "interrupted"
+    stopped_at = results["iteration"]
+    assert 0 < stopped_at < 200
+    # the policy of the interrupted run is loadable
+    policy_fn, params, meta = load_policy(run / "policy")
+    assert policy_fn(params, jnp.zeros((73,))).shape == (4,)
+    done = subprocess.run([sys.executable, "-m", "icarus_jax.train", "--resume", str(run), "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    results = json.loads((run / "results.json").read_text())
+    assert results["status"] == "finished" and results["iteration"] == 200
+
+
+@pytest.mark.parametrize("make_dir, message", [
+    (lambda p: p / "missing", "no run there"),
+    (lambda p: (p / "empty").mkdir() or p / "empty", "no run there"),
+])
+def test_resume_bad_directory_exits_2(tmp_path, make_dir, message):
+    target = make_dir(tmp_path)
+    out = subprocess.run([sys.executable, "-m", "icarus_jax.train", "--resume", str(target)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_truncated_checkpoint_exits_2(tmp_path):
+    run = tmp_path / "run"
+    cfg = dataclasses.replace(RESUME_CFG, total_steps=2 * RESUME_CFG.steps_per_iteration)
+    train(cfg, run, show_progress=False)
+    (run / "config.json").write_text(json.dumps(dataclasses.replace(cfg, total_steps=4 * cfg.steps_per_iteration).to_json()))
+    # truncate every array file of the newest checkpoint
+    newest = max((p for p in (run / "checkpoints").iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
+    for f in newest.rglob("*"):
+        if f.is_file() and f.stat().st_size > 64 and f.suffix not in (".json",) and "manifest" not in str(f):
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    out = subprocess.run([sys.executable, "-m", "icarus_jax.train", "--resume", str(run)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert out.stderr.strip().splitlines()[-1].startswith("error:") and "Traceback" not in out.stderr
+
+
+def test_existing_run_is_not_overwritten(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    out = subprocess.run([sys.executable, "-m", "icarus_jax.train", "--preset", "smoke", "--out", str(run)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "already holds a run" in out.stderr
