@@ -13,12 +13,19 @@ import jax
 import jax.numpy as jnp
 
 from bench.common import device_info, peak_memory_bytes, print_table, time_call, write_json
+from mujoco import mjx
+
 from icarus_jax.envs import make_env
+from icarus_jax.envs.drone import mj_model
 from icarus_jax.train.networks import make_networks, make_policy_fn
 
 
-def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int) -> dict:
+def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, render_geoms: bool = False) -> dict:
     env = make_env()
+    if render_geoms:
+        # The physics model before it dropped the ~50 render-only geoms: same bodies, joint,
+        # mocap slots and actuators, so the drone runs unchanged on it (for the before/after).
+        env.drone.model = mjx.put_model(mj_model(env.params, visual=True))
     nets, params = make_networks(env.observation_size, env.action_size, (256, 256), jax.random.PRNGKey(1), -0.5)
     policy_fn = make_policy_fn(nets)
     step = jax.vmap(env.step)
@@ -50,7 +57,7 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int) -> d
         jax.block_until_ready(holder["s"].obs)
 
     median, _ = time_call(once, repeats)
-    return {"batch": batch, "policy": policy, "compile_s": compile_s, "steps_per_s": batch * steps / median,
+    return {"batch": batch, "policy": policy, "geoms": env.drone.model.ngeom, "compile_s": compile_s, "steps_per_s": batch * steps / median,
             "ms_per_step": 1e3 * median / steps, "peak_mem_MiB": (peak_memory_bytes() or 0) / 2**20 or None}
 
 
@@ -61,12 +68,13 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--policy", action="store_true", help="MLP policy in the loop")
     p.add_argument("--stage", type=int, default=0)
+    p.add_argument("--render-geoms", action="store_true", help="step the model with its render geoms (the old physics model)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     info = device_info()
-    rows = [measure(b, args.steps, args.repeats, args.policy, args.stage) for b in args.batch]
+    rows = [measure(b, args.steps, args.repeats, args.policy, args.stage, args.render_geoms) for b in args.batch]
     print(f"env throughput on {info['device']} ({info['backend']}), jax {info['jax']}, mujoco {info['mujoco']}")
-    print_table(rows, ["batch", "policy", "compile_s", "steps_per_s", "ms_per_step", "peak_mem_MiB"])
+    print_table(rows, ["batch", "policy", "geoms", "compile_s", "steps_per_s", "ms_per_step", "peak_mem_MiB"])
     write_json(args.json, {"bench": "env_throughput", "info": info, "args": vars(args), "rows": rows})
 
 
