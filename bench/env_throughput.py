@@ -26,6 +26,7 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
         # The physics model before it dropped the ~50 render-only geoms: same bodies, joint,
         # mocap slots and actuators, so the drone runs unchanged on it (for the before/after).
         env.drone.model = mjx.put_model(mj_model(env.params, visual=True))
+        env._data0 = mjx.make_data(env.drone.model)
     nets, params = make_networks(env.observation_size, env.action_size, (256, 256), jax.random.PRNGKey(1), -0.5)
     policy_fn = make_policy_fn(nets)
     step = jax.vmap(env.step)

@@ -107,6 +107,7 @@ class TrainCheckpointer:
 def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600; a policy is meant to be shared
     with os.fdopen(fd, "wb") as f:
         f.write(data)
         f.flush()
