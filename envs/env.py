@@ -172,13 +172,6 @@ class RacingEnv(Env):
             gate_step=jnp.full((MAX_GATES,), -1, jnp.int32), key=k_next)
         return data, race
 
-    def reset_on_course(self, rng: jax.Array, course: Course, stage: jax.Array | int = 0) -> State:
-        """Like `reset`, on a given course (the course's own start pose is used as is)."""
-        state = self.reset(rng, stage)
-        data, race = self._new_episode(rng, jnp.asarray(stage, jnp.int32), course)
-        return state.replace(pipeline_state=data, obs=self._observe(data, race),
-                             info={**state.info, "race": race, "n_gates": course.n_gates})
-
     def _observe(self, data: mjx.Data, race: RaceState, budget: jax.Array | None = None) -> jax.Array:
         if budget is None:
             budget = self.table.gate_time_budget_entry[race.episode_stage]

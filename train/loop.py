@@ -16,6 +16,7 @@ from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer, save_polic
 from icarus_jax.config import TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.stages import STAGE_SETS
+from icarus_jax.eval.grade import rank_key
 from icarus_jax.progress import MetricsLog, ProgressBar
 from icarus_jax.train.networks import make_networks, make_policy_fn
 from icarus_jax.train.step import (
@@ -35,14 +36,6 @@ class RunError(ValueError):
 def env_for(config: TrainConfig) -> RacingEnv:
     return make_env(stages=STAGE_SETS[config.stages], action_mode=config.action_mode,
                     max_episode_steps=config.max_episode_steps)
-
-
-def _grade_key(kpis: dict[str, Any]) -> tuple:
-    """Best checkpoint order: grade, then completion, then (shorter) lap time."""
-    order = {"S": 4, "A": 3, "B": 2, "C": 1, "D": 0}
-    lap = kpis.get("mean_lap_time_s")
-    lap = lap if lap is not None and np.isfinite(lap) else 1e9
-    return (order.get(str(kpis.get("grade", "D"))[:1], 0), kpis.get("completion_rate", 0.0), -lap)
 
 
 class _StopFlag:
@@ -130,7 +123,7 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, sho
     best_file = run_dir / "best" / "eval.json"
     if best_file.is_file():
         best_kpis = json.loads(best_file.read_text()).get("kpis")
-        best_key = _grade_key(best_kpis) if best_kpis else None
+        best_key = rank_key(best_kpis) if best_kpis else None
 
     t_start = time.monotonic()
     compile_s = None
@@ -170,8 +163,8 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, sho
             if evaluator is not None and config.eval_every_chunks and (
                     chunks_done % config.eval_every_chunks == 0 or final):
                 last_eval = _evaluate_and_keep_best(evaluator, ts, config, run_dir, it_end, steps_end, wall)
-                k = _grade_key(last_eval["kpis"])
-                if best_key is None or k > best_key:
+                k = rank_key(last_eval["kpis"])
+                if best_key is None or k < best_key:
                     best_key, best_kpis = k, last_eval["kpis"]
                     save_policy(run_dir / "best", ts.params, config,
                                 {"iteration": it_end, "env_steps": steps_end, "kpis": best_kpis})
