@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from icarus_jax.config import field_checker
 from icarus_jax.envs.drone import MAX_GATES
 
 
@@ -63,10 +64,8 @@ class StageConfig:
     speed_entry_fraction: float = 0.5  # speed terms start at this fraction of the stage's values
 
     def validate(self, name: str = "stage") -> None:
-        """Raise ValueError naming the field and its allowed range."""
-        def need(ok: bool, field: str, allowed: str) -> None:
-            if not ok:
-                raise ValueError(f"{name}.{field}={getattr(self, field)!r}: must be {allowed}")
+        """Raise ConfigError (a ValueError) naming the field and its allowed range."""
+        need = field_checker(self, f"{name}.")
 
         need(1 <= self.n_gates <= MAX_GATES, "n_gates", f"in [1, {MAX_GATES}]")
         need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle")

@@ -16,6 +16,15 @@ class ConfigError(ValueError):
     """A config value is out of range; the message names the field and what is allowed."""
 
 
+def field_checker(obj: Any, prefix: str = ""):
+    """`need(ok, field, allowed)`: raise ConfigError "<prefix><field>=<value>: must be <allowed>"
+    unless ok. The one way configs and stages report a bad value."""
+    def need(ok: bool, field: str, allowed: str) -> None:
+        if not ok:
+            raise ConfigError(f"{prefix}{field}={getattr(obj, field)!r}: must be {allowed}")
+    return need
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     # run
@@ -64,9 +73,7 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         """Raise ConfigError naming the first bad field and its allowed range."""
-        def need(ok: bool, field: str, allowed: str) -> None:
-            if not ok:
-                raise ConfigError(f"{field}={getattr(self, field)!r}: must be {allowed}")
+        need = field_checker(self)
 
         need(self.total_steps > 0, "total_steps", "> 0")
         need(self.num_envs >= 1, "num_envs", ">= 1")
