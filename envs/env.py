@@ -8,10 +8,11 @@ What `State.info` holds:
 - inputs written by the trainer: `stage` (int32, the stage the next reset draws for) and
   `speed_progress` (float32, the speed scheduler's position within the stage);
 - the outcome of the step just taken, before any auto-reset: `gates_passed`, `next_gate`,
-  `n_gates`, `crashed`, `timed_out`, `lap_complete`, `success`, `episode_time_s`,
-  `episode_steps`, `episode_return`, `jerk_mean`, `jerk_max`, `episode_stage`, `truncation`
-  (Brax's name for a time limit: the value bootstraps) and `final_obs` (the observation before
-  the reset, for bootstrapping);
+  `n_gates`, `crashed`, `timed_out` (the gate time budget expired, or the episode step limit
+  was reached), `lap_complete`, `success`, `episode_time_s`, `episode_steps`, `episode_return`,
+  `jerk_mean`, `jerk_max`, `episode_stage`, `truncation` (Brax's name for a time limit whose
+  value bootstraps: the episode step limit only; a budget expiry is a failure, a termination)
+  and `final_obs` (the observation before the reset, for bootstrapping);
 - `race`: the env's own live state (`RaceState`) of the episode now running;
 - Brax's own names, which `brax.training.agents.ppo.train` and its evaluator read when the env is
   wrapped in `VmapWrapper` only: `steps` (episode steps, float), `episode_done` and
@@ -125,7 +126,9 @@ class RacingEnv(Env):
             key_reset, key = jax.random.split(race.key)
             new_data, new_race = self._new_episode(key_reset, state.info["stage"])
             race = race.replace(key=key)
-            new_obs = self._observe(new_data, new_race)
+            new_budget = scheduled_params(self.table, state.info["stage"],
+                                          state.info["speed_progress"]).gate_time_budget
+            new_obs = self._observe(new_data, new_race, new_budget)
             pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
             data = data.replace(
                 qpos=pick(new_data.qpos, data.qpos), qvel=pick(new_data.qvel, data.qvel),
@@ -180,8 +183,7 @@ class RacingEnv(Env):
             body_rate=data.qvel[3:6], course=race.course, next_gate=race.gates_passed,
             prev_raw_action=race.prev_raw, prev_applied_action=race.prev_applied,
             motor_thrust_frac=race.motor_thrust / self.params.max_motor_thrust_n,
-            steps_since_gate=race.steps_since_gate, gate_time_budget=budget, steps=race.steps,
-            max_episode_steps=self.max_episode_steps)
+            steps_since_gate=race.steps_since_gate, gate_time_budget=budget, steps=race.steps)
 
     def _advance(self, state: State, action: jax.Array):
         """One control step of one episode, before any reset."""
@@ -226,8 +228,13 @@ class RacingEnv(Env):
         crashed = events.crashed_frame | events.crashed_floor | events.out_of_bounds | ~finite
         steps = race.steps + 1
         steps_since_gate = jnp.where(passed, 0, race.steps_since_gate + 1)
-        timed_out = (~crashed) & (~lap_complete) & (
-            (steps >= self.max_episode_steps) | (steps_since_gate > sched.gate_time_budget))
+        # The gate time budget is part of the task (it is in the observation and the speed
+        # scheduler tightens it): its expiry is a failure, a termination. Only the episode step
+        # limit is a time limit whose value bootstraps (Brax's `truncation`).
+        running = (~crashed) & (~lap_complete)
+        budget_expired = running & (steps_since_gate > sched.gate_time_budget)
+        time_limit = running & ~budget_expired & (steps >= self.max_episode_steps)
+        timed_out = budget_expired | time_limit
         success = lap_complete & ~crashed
         done = crashed | success | timed_out
 
@@ -261,7 +268,7 @@ class RacingEnv(Env):
             "episode_time_s": (steps * dt).astype(jnp.float32),
             "episode_steps": steps, "episode_return": race.episode_return, "jerk_mean": jerk.mean,
             "jerk_max": jerk.peak, "episode_stage": race.episode_stage,
-            "truncation": timed_out.astype(jnp.float32),
+            "truncation": time_limit.astype(jnp.float32),
             "steps": steps.astype(jnp.float32), "episode_done": done.astype(jnp.float32),
             "episode_metrics": {"sum_reward": race.episode_return, "length": steps.astype(jnp.float32)},
         }

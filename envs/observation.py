@@ -29,8 +29,8 @@ read as zeros with their valid flag 0.
 | 58-61 | motor thrusts, 0..max mapped to -1..1                 | -     | -      | 1      |
 | 62    | fraction of the course's gates passed                 | -     | -      | 1      |
 | 63    | gates remaining                                       | -     | gates  | /10    |
-| 64    | steps since the last gate over the gate time budget   | -     | -      | 1      |
-| 65    | episode steps over the episode limit                  | -     | -      | 1      |
+| 64    | gate time budget left: budget minus steps since gate  | -     | steps  | /300   |
+| 65    | episode steps                                         | -     | steps  | /1000  |
 | 66    | altitude above the floor                              | world | m      | /5     |
 | 67-70 | previous applied (smoothed) action                    | -     | -      | 1      |
 | 71    | speed                                                 | -     | m/s    | /10    |
@@ -51,6 +51,11 @@ VEL_SCALE_MPS = 10.0
 RATE_SCALE_RADPS = 10.0
 LOCAL_POS_SCALE_M = 5.0
 ALT_SCALE_M = 5.0
+# Timers use fixed scales, never the run's own limits, so that training (scheduled budgets,
+# 1000-step episodes) and evaluation (a fixed 300-step budget, 2000-step episodes) show the
+# policy the same number for the same situation.
+GATE_TIMER_SCALE_STEPS = 300.0
+EPISODE_TIMER_SCALE_STEPS = 1000.0
 OBS_CLIP = 10.0
 
 # name -> (start, stop) of each group; the table above in code form (tests check it).
@@ -73,8 +78,13 @@ def _wrap(angle: jax.Array) -> jax.Array:
 def observe(*, pos: jax.Array, vel: jax.Array, rot: jax.Array, body_rate: jax.Array, course: Course,
             next_gate: jax.Array, prev_raw_action: jax.Array, prev_applied_action: jax.Array,
             motor_thrust_frac: jax.Array, steps_since_gate: jax.Array, gate_time_budget: jax.Array,
-            steps: jax.Array, max_episode_steps: int) -> jax.Array:
-    """The 73-dim observation of one drone (see the module table)."""
+            steps: jax.Array) -> jax.Array:
+    """The 73-dim observation of one drone (see the module table).
+
+    `gate_time_budget` is the number of control steps the episode allows between gates (the
+    scheduled budget in training, the harness's fixed one in evaluation); the policy sees how
+    much of it is left, so a budget expiry, which ends the episode as a failure, is observable.
+    """
     rot_t = rot.T  # world -> body
     euler = euler_from_mat(rot)
     idx = next_gate + jnp.arange(3)
@@ -111,8 +121,8 @@ def observe(*, pos: jax.Array, vel: jax.Array, rot: jax.Array, body_rate: jax.Ar
         jnp.stack([
             next_gate / n,
             (n - next_gate) / MAX_GATES,
-            steps_since_gate / gate_time_budget,
-            steps / max_episode_steps,
+            (gate_time_budget - steps_since_gate) / GATE_TIMER_SCALE_STEPS,
+            steps / EPISODE_TIMER_SCALE_STEPS,
             pos[2] / ALT_SCALE_M,
         ]),
         prev_applied_action,

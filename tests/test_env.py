@@ -123,7 +123,7 @@ def _budget_end(env) -> int:
     return int(math.floor(env.stages[0].gate_time_budget_target))
 
 
-def test_gate_time_budget_ends_episode_as_truncation(env, scripted):
+def test_gate_time_budget_ends_episode_as_termination(env, scripted):
     rec, script = scripted["records"], scripted["script"]
     n_steps = rec["done"].shape[0]
     stage0 = env.stages[0]
@@ -134,7 +134,8 @@ def test_gate_time_budget_ends_episode_as_truncation(env, scripted):
     # gate; the episode ends on the first step beyond it, the 201st.
     assert t == _budget_end(env)
     assert rec["timed_out"][t, i] and not rec["crashed"][t, i]
-    assert rec["truncation"][t, i] == 1.0
+    # A budget expiry is a failure of the task, not a time limit: nothing bootstraps it.
+    assert rec["truncation"][t, i] == 0.0
     assert rec["episode_time_s"][t, i] == pytest.approx((t + 1) * DT)
     assert rec["reward/crash"][t, i] == 0.0
     # Hovering in still air holds the altitude meanwhile.
@@ -211,3 +212,19 @@ def test_stress_large_batch_does_not_hang(env, reset_pool, random_rollout):
     final, stats = random_rollout(reset_pool, jax.random.PRNGKey(6), 20)
     assert bool(stats["state_finite"])
     assert np.all(np.isfinite(np.asarray(final.obs)))
+
+
+def test_episode_step_limit_is_a_truncation():
+    # The step limit of training is a time limit: the episode could have gone on, so its value
+    # bootstraps (truncation 1), unlike a budget expiry or a crash.
+    from icarus_jax.envs import make_env
+
+    short = make_env(max_episode_steps=3)
+    step = jax.jit(short.step)
+    state = short.reset(jax.random.PRNGKey(3))
+    for _ in range(3):
+        assert float(state.done) == 0.0
+        state = step(state, jnp.zeros(4))
+    assert float(state.done) == 1.0 and bool(state.info["timed_out"])
+    assert not bool(state.info["crashed"])
+    assert float(state.info["truncation"]) == 1.0

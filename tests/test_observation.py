@@ -51,7 +51,7 @@ EXPECTED_ROWS = {
     "motor_thrust": ("motor thrust", "-"),
     "progress": ("fraction of the course's gates passed", "-"),
     "gates_remaining": ("gates remaining", "-"),
-    "gate_timer": ("since the last gate", "-"),
+    "gate_timer": ("gate time budget left", "-"),
     "episode_timer": ("episode steps", "-"),
     "altitude": ("altitude", "world"),
     "prev_applied_action": ("applied", "-"),
@@ -114,7 +114,7 @@ def _obs(pos, vel, rot, next_gate=0, rate=(0.0, 0.0, 0.0), thrust_frac=0.25, ste
                   prev_applied_action=jnp.asarray(applied, jnp.float32),
                   motor_thrust_frac=jnp.full(4, thrust_frac, jnp.float32),
                   steps_since_gate=jnp.int32(steps_since_gate), gate_time_budget=jnp.float32(budget),
-                  steps=jnp.int32(steps), max_episode_steps=1000)
+                  steps=jnp.int32(steps))
     assert obs.shape == (OBS_SIZE,)
     o = np.asarray(obs)
     return {name: o[a:b] for name, (a, b) in OBS_LAYOUT.items()}
@@ -147,8 +147,8 @@ def test_at_the_start_facing_gate_1():
     _close(o["motor_thrust"], [-0.5] * 4)  # a quarter of max thrust on -1..1
     _close(o["progress"], [0.0])
     _close(o["gates_remaining"], [0.3])
-    _close(o["gate_timer"], [0.25])  # 50 of 200 steps
-    _close(o["episode_timer"], [0.1])  # 100 of 1000
+    _close(o["gate_timer"], [0.5])  # 150 of a 200-step budget left, /300
+    _close(o["episode_timer"], [0.1])  # 100 steps, /1000
     _close(o["altitude"], [0.4])
     _close(o["prev_applied_action"], [0.5, 0.6, -0.7, 0.8])
     _close(o["speed"], [0.2])
@@ -204,3 +204,25 @@ def test_random_rollouts_stay_finite_and_mostly_within_5(random_rollout_256):
     names = {i: name for name, (a, b) in OBS_LAYOUT.items() for i in range(a, b)}
     bad = {names[i]: float(within[i]) for i in range(OBS_SIZE) if within[i] < 0.95}
     assert not bad, bad
+
+
+def test_training_and_evaluation_observe_the_same_state_alike(env, scripted):
+    # The training env (1000-step episodes, scheduled budgets) and the Track Alpha harness's env
+    # (2000 steps, a fixed 300-step budget) must turn one state into one observation: the timers
+    # use fixed scales, not each env's own limits.
+    import jax
+    from icarus_jax.eval.harness import make_eval_env
+
+    eval_env = make_eval_env()
+    assert eval_env.max_episode_steps != env.max_episode_steps
+    state = jax.tree_util.tree_map(lambda x: x[0], scripted["final"])
+    race = state.info["race"]
+    race = race.replace(steps=jnp.int32(137), steps_since_gate=jnp.int32(41))
+    budget = jnp.float32(180.0)
+    got_train = np.asarray(env._observe(state.pipeline_state, race, budget))
+    got_eval = np.asarray(eval_env._observe(state.pipeline_state, race, budget))
+    np.testing.assert_array_equal(got_train, got_eval)
+    a, _ = OBS_LAYOUT["gate_timer"]
+    assert got_train[a] == pytest.approx((180 - 41) / 300)
+    a, _ = OBS_LAYOUT["episode_timer"]
+    assert got_train[a] == pytest.approx(137 / 1000)
