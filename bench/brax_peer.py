@@ -203,37 +203,45 @@ def run_icarus(config: TrainConfig, env, chunks: int, per_chunk: int, args) -> d
 
 
 # -- Brax PPO ------------------------------------------------------------------------------------
-def brax_env(env, episode_log: bool):
-    """Our env as Brax sees it: only vmapped (our env resets itself with fresh courses; Brax's
-    AutoResetWrapper would replay a cached first state). Brax's rollout always reads
-    `info["truncation"]`, `info["episode_done"]` and `info["episode_metrics"]`; our env provides
-    them (this fills them in if an older env lacks the last two). With `episode_log`, each
-    episode's success and gates passed join `episode_metrics`, which Brax's training logger
-    averages over the last 100 finished episodes. Nothing else changes."""
+def brax_env(env, episode_log: bool, num_envs: int, refresh_every: int):
+    """Our env as Brax sees it (`wrap_env=False`): the batched `AutoResetWrapper`, the one icarus
+    trains, so finished episodes restart from a pool of fresh starts (Brax's own AutoResetWrapper
+    would replay one cached first state). Brax's trainer knows nothing of the pool, so the step
+    redraws it every `refresh_every` env steps (one Brax iteration: batch_size x minibatches
+    = num_envs trajectories of one unroll), at the pool's stage and scheduler progress 0. Brax's
+    rollout reads `info["truncation"]`, `info["episode_done"]` and `info["episode_metrics"]`,
+    which the env provides; with `episode_log`, each episode's success and gates passed join
+    `episode_metrics`, which Brax's training logger averages over the last 100 finished episodes.
+    """
     from brax.envs.base import Wrapper
-    from brax.envs.wrappers.training import VmapWrapper
 
-    class BraxNames(Wrapper):
+    from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size
+
+    class BraxBatch(Wrapper):
         def reset(self, rng):
-            return self._add(self.env.reset(rng))
+            state = self.env.reset(rng)
+            return self._add(state.replace(info={**state.info, "refresh_clock": jnp.zeros((), jnp.int32)}))
 
         def step(self, state, action):
-            return self._add(self.env.step(state, action))
+            clock = state.info["refresh_clock"]
+            # A real branch: Brax runs its rollout under pmap, not vmap, so only one side runs.
+            state = jax.lax.cond(
+                (clock > 0) & (clock % refresh_every == 0),
+                lambda s: self.env.refresh(s, s.info[POOL_KEY].stage, 0.0), lambda s: s, state)
+            state = self.env.step(state, action)
+            return self._add(state.replace(info={**state.info, "refresh_clock": clock + 1}))
 
         @staticmethod
         def _add(state):
             info = dict(state.info)
-            info.setdefault("episode_done", state.done)
-            metrics = dict(info.get("episode_metrics") or {
-                "sum_reward": info["episode_return"],
-                "length": info["episode_steps"].astype(jnp.float32)})
+            metrics = dict(info["episode_metrics"])
             if episode_log:
-                metrics["success"] = info["success"].astype(jnp.float32)
-                metrics["gates_passed"] = info["gates_passed"].astype(jnp.float32)
+                metrics["success"] = info["outcome"].success.astype(jnp.float32)
+                metrics["gates_passed"] = info["outcome"].gates_passed.astype(jnp.float32)
             info["episode_metrics"] = metrics
             return state.replace(info=info)
 
-    return VmapWrapper(BraxNames(env))
+    return BraxBatch(AutoResetWrapper(env, default_pool_size(num_envs)))
 
 
 def brax_network_factory(config: TrainConfig):
@@ -255,7 +263,7 @@ def run_brax(config: TrainConfig, env, chunks: int, per_chunk: int, args, episod
     (a host callback every iteration) records the rolling success rate against env steps."""
     from brax.training.agents.ppo import train as ppo
 
-    wrapped = brax_env(env, episode_log)
+    wrapped = brax_env(env, episode_log, config.num_envs, config.unroll_length)
     points, curve, epoch_sps = [], [], []
     tag = "brax+log" if episode_log else "brax"
     t_launch = time.perf_counter()

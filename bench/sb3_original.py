@@ -41,14 +41,14 @@ def _jitted_env(stages: str, max_episode_steps: int):
 
     cpu = jax.devices("cpu")[0]
     with jax.default_device(cpu):
-        env = make_env(stages=STAGE_SETS[stages], max_episode_steps=max_episode_steps, auto_reset=False)
+        env = make_env(stages=STAGE_SETS[stages], max_episode_steps=max_episode_steps)
     return env, jax.jit(env.reset), jax.jit(env.step), cpu
 
 
 def make_gym_env(stages: str = "stage0", max_episode_steps: int = 1000, seed: int = 0):
     """A `gymnasium.Env` over one episode of our env: reset/step call a jitted single-env
-    `env.reset`/`env.step` on the CPU device and return numpy. The env is built with
-    `auto_reset=False`: the vec env resets it, and the last observation of an episode is its own."""
+    `env.reset`/`env.step` on the CPU device and return numpy. The env runs one episode (it
+    never resets itself): the vec env resets it, and the last observation of an episode is its own."""
     import gymnasium as gym
     import jax
     from icarus_jax.envs import OBS_SIZE
@@ -80,8 +80,8 @@ def make_gym_env(stages: str = "stage0", max_episode_steps: int = 1000, seed: in
                 self._state = step_fn(self._state, np.asarray(action, np.float32))
                 s = self._state
                 obs, reward, done, trunc, success, gates = jax.device_get(
-                    (s.obs, s.reward, s.done, s.info["truncation"], s.info["success"],
-                     s.info["gates_passed"]))
+                    (s.obs, s.reward, s.done, s.info["truncation"], s.info["outcome"].success,
+                     s.info["outcome"].gates_passed))
             done, trunc = bool(done > 0), bool(trunc > 0)
             info: dict[str, Any] = {}
             if done:

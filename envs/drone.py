@@ -3,7 +3,8 @@
 The drone is one MuJoCo free body stepped by MJX with contacts and constraints off. Four motor
 actuators on rotor sites carry thrust and rotor yaw torque; drag, wind and the mass randomization
 act through `xfrc_applied`. Motor lag and the body-rate controller run in JAX at physics rate.
-Gates are mocap bodies in the same model so that each env's course lives in its `mjx.Data`.
+The physics model holds the drone alone; gates are arrays in the env's course, and bodies only in
+the render model (`mj_model(render=True)`) that videos draw.
 """
 
 from __future__ import annotations
@@ -95,13 +96,16 @@ GATE_DEPTH_M = 0.05
 FLOOR_CLEARANCE_M = 0.05
 
 
-def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 1.2, visual: bool = True) -> str:
-    """The MJCF text: drone, MAX_GATES mocap gates and a floor.
+def build_mjcf(params: DroneParams = DroneParams(), render: bool = False,
+               render_gate_size_m: float = 1.2) -> str:
+    """The MJCF text of the physics model, or with `render=True` of the render model.
 
-    Geoms only draw (contacts are off; gates and floor are decided geometrically), so the
-    physics model is built with `visual=False`: the same bodies, joint, mocap slots and
-    actuators, no geoms. That spares MJX the pose of ~50 geoms at every physics substep, and
-    the render model's qpos/mocap layout stays identical."""
+    The physics model is the drone alone: one free body with its mass and inertia, four rotor
+    sites and four motors; no geoms, no mocap bodies, no floor. Gates and floor are decided
+    geometrically from the course arrays (contacts are off), so MJX has nothing else to pose at
+    each substep (ten mocap gate bodies made bare `mjx.step` ~2.2x slower on a CPU). The render
+    model adds what videos draw: the drone's geoms, MAX_GATES mocap gates, a floor, a light and
+    cameras. Both share the drone body, so a physics qpos renders unchanged."""
     xy, sign = params.rotor_layout()
     ixx, iyy, izz = params.inertia_kgm2
     km = params.yaw_torque_per_thrust_m
@@ -110,75 +114,79 @@ def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 
         f'      <site name="rotor{i}" pos="{x:.5f} {y:.5f} 0.01" size="0.03"/>'
         for i, (x, y) in enumerate(xy)
     )
-    props = "\n".join(
-        f'      <geom type="cylinder" pos="{x:.5f} {y:.5f} 0.015" size="0.06 0.004" '
-        f'rgba="0.2 0.2 0.2 0.6" mass="0"/>'
-        for x, y in xy
-    )
     motors = "\n".join(
         f'    <motor name="motor{i}" site="rotor{i}" gear="0 0 1 0 0 {s * km:.5f}" '
         f'ctrllimited="true" ctrlrange="0 {fmax * 2:.4f}"/>'
         for i, s in enumerate(sign)
     )
-    half, w = render_gate_size_m / 2.0, GATE_FRAME_WIDTH_M / 2.0
-    gates = []
-    for g in range(MAX_GATES):
-        bars = [
-            (0, 0, half + w, GATE_DEPTH_M / 2, half + 2 * w, w),
-            (0, 0, -half - w, GATE_DEPTH_M / 2, half + 2 * w, w),
-            (0, half + w, 0, GATE_DEPTH_M / 2, w, half),
-            (0, -half - w, 0, GATE_DEPTH_M / 2, w, half),
-        ]
-        geoms = "".join(
-            f'<geom type="box" pos="{x} {y} {z}" size="{sx} {sy} {sz}" rgba="1 0.45 0 1"/>'
-            for x, y, z, sx, sy, sz in bars
-        ) if visual else ""
-        gates.append(f'    <body name="gate{g}" mocap="true" pos="0 0 -10">{geoms}</body>')
-    gates_xml = "\n".join(gates)
-    text = f"""<mujoco model="icarus_racing_quad">
-  <option timestep="{params.physics_dt_s}" integrator="Euler" jacobian="sparse" gravity="0 0 -{GRAVITY_MPS2}">
-    <flag contact="disable" constraint="disable"/>
-  </option>
-  <default><geom contype="0" conaffinity="0"/></default>
+    drone_geoms = world = scene = ""
+    if render:
+        drone_geoms = "\n".join([
+            '      <geom type="box" size="0.05 0.05 0.02" rgba="0.1 0.4 0.9 1" mass="0"/>',
+            f'      <geom type="capsule" fromto="{xy[0, 0]} {xy[0, 1]} 0 {xy[2, 0]} {xy[2, 1]} 0" '
+            'size="0.008" rgba="0.1 0.1 0.1 1" mass="0"/>',
+            f'      <geom type="capsule" fromto="{xy[1, 0]} {xy[1, 1]} 0 {xy[3, 0]} {xy[3, 1]} 0" '
+            'size="0.008" rgba="0.1 0.1 0.1 1" mass="0"/>',
+            *(f'      <geom type="cylinder" pos="{x:.5f} {y:.5f} 0.015" size="0.06 0.004" '
+              'rgba="0.2 0.2 0.2 0.6" mass="0"/>' for x, y in xy),
+            '      <camera name="chase" mode="trackcom" pos="-3 0 1.2" xyaxes="0 -1 0 0.35 0 1"/>',
+        ])
+        world = "\n".join([
+            '    <light pos="0 0 30" dir="0 0 -1" directional="true"/>',
+            '    <geom name="floor" type="plane" size="60 60 0.1" material="grid"/>',
+            *_render_gates(render_gate_size_m),
+            '    <camera name="top" pos="0 0 28" xyaxes="1 0 0 0 1 0"/>',
+        ])
+        scene = """  <default><geom contype="0" conaffinity="0"/></default>
   <visual><global offwidth="640" offheight="480"/></visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" width="512" height="512" rgb1="0.25 0.3 0.35" rgb2="0.3 0.35 0.4"/>
     <material name="grid" texture="grid" texrepeat="40 40"/>
-  </asset>
+  </asset>"""
+    lines = f"""<mujoco model="icarus_racing_quad">
+  <option timestep="{params.physics_dt_s}" integrator="Euler" jacobian="sparse" gravity="0 0 -{GRAVITY_MPS2}">
+    <flag contact="disable" constraint="disable"/>
+  </option>
+{scene}
   <worldbody>
-    <light pos="0 0 30" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="60 60 0.1" material="grid"/>
     <body name="drone" pos="0 0 1">
       <freejoint name="drone"/>
       <inertial pos="0 0 0" mass="{params.mass_kg}" diaginertia="{ixx} {iyy} {izz}"/>
-      <geom type="box" size="0.05 0.05 0.02" rgba="0.1 0.4 0.9 1" mass="0"/>
-      <geom type="capsule" fromto="{xy[0, 0]} {xy[0, 1]} 0 {xy[2, 0]} {xy[2, 1]} 0" size="0.008" rgba="0.1 0.1 0.1 1" mass="0"/>
-      <geom type="capsule" fromto="{xy[1, 0]} {xy[1, 1]} 0 {xy[3, 0]} {xy[3, 1]} 0" size="0.008" rgba="0.1 0.1 0.1 1" mass="0"/>
-{props}
+{drone_geoms}
 {sites}
-      <camera name="chase" mode="trackcom" pos="-3 0 1.2" xyaxes="0 -1 0 0.35 0 1"/>
     </body>
-{gates_xml}
-    <camera name="top" pos="0 0 28" xyaxes="1 0 0 0 1 0"/>
+{world}
   </worldbody>
   <actuator>
 {motors}
   </actuator>
-</mujoco>"""
-    if not visual:
-        text = "\n".join(line for line in text.splitlines() if not line.strip().startswith("<geom"))
-    return text
+</mujoco>""".splitlines()
+    return "\n".join(line for line in lines if line.strip())
+
+
+def _render_gates(gate_size_m: float) -> list[str]:
+    """MAX_GATES mocap gate bodies (four frame bars each), parked under the floor until posed."""
+    half, w = gate_size_m / 2.0, GATE_FRAME_WIDTH_M / 2.0
+    bars = [
+        (0, 0, half + w, GATE_DEPTH_M / 2, half + 2 * w, w),
+        (0, 0, -half - w, GATE_DEPTH_M / 2, half + 2 * w, w),
+        (0, half + w, 0, GATE_DEPTH_M / 2, w, half),
+        (0, -half - w, 0, GATE_DEPTH_M / 2, w, half),
+    ]
+    geoms = "".join(f'<geom type="box" pos="{x} {y} {z}" size="{sx} {sy} {sz}" rgba="1 0.45 0 1"/>'
+                    for x, y, z, sx, sy, sz in bars)
+    return [f'    <body name="gate{g}" mocap="true" pos="0 0 -10">{geoms}</body>' for g in range(MAX_GATES)]
 
 
 @functools.lru_cache(maxsize=8)
-def mj_model(params: DroneParams = DroneParams(), visual: bool = True) -> mujoco.MjModel:
-    """The compiled MuJoCo model (host side). `visual=True` (rendering) has every geom."""
-    return mujoco.MjModel.from_xml_string(build_mjcf(params, visual=visual))
+def mj_model(params: DroneParams = DroneParams(), render: bool = False) -> mujoco.MjModel:
+    """The compiled MuJoCo model (host side): the physics model, or the render model for videos."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(params, render=render))
 
 
 def mjx_model(params: DroneParams = DroneParams()) -> mjx.Model:
-    """The physics model on the default device (`mjx.put_model`, no geoms), built once per env."""
-    return mjx.put_model(mj_model(params, visual=False))
+    """The physics model on the default device (`mjx.put_model`), built once per env."""
+    return mjx.put_model(mj_model(params))
 
 
 @struct.dataclass

@@ -1,22 +1,19 @@
 """The racing env with Brax's interface: `reset(key) -> State`, `step(State, action) -> State`.
 
-One env is one drone on one course; `jax.vmap` batches it. Finished episodes reset themselves
-inside `step` with a fresh course drawn for `state.info["stage"]` (the trainer writes the
-curriculum's stage there), so auto-reset follows promotions and never replays a cached start.
+One env is one drone flying one episode on one course; `jax.vmap` batches it. The env itself
+never resets: a finished episode keeps stepping until a wrapper (envs/wrappers.py) starts the
+next one, in training from a pool of fresh starts drawn for the curriculum's current stage, in
+evaluation by freezing the terminal state.
 
 What `State.info` holds:
-- inputs written by the trainer: `stage` (int32, the stage the next reset draws for) and
-  `speed_progress` (float32, the speed scheduler's position within the stage);
-- the outcome of the step just taken, before any auto-reset: `gates_passed`, `next_gate`,
-  `n_gates`, `crashed`, `timed_out` (the gate time budget expired, or the episode step limit
-  was reached), `lap_complete`, `success`, `episode_time_s`, `episode_steps`, `episode_return`,
-  `jerk_mean`, `jerk_max`, `episode_stage`, `truncation` (Brax's name for a time limit whose
-  value bootstraps: the episode step limit only; a budget expiry is a failure, a termination)
-  and `final_obs` (the observation before the reset, for bootstrapping);
+- `speed_progress` (float32), an input: the speed scheduler's position within the stage, written
+  by the trainer (through the auto-reset wrapper's `refresh`) and read at every step;
 - `race`: the env's own live state (`RaceState`) of the episode now running;
-- Brax's own names, which `brax.training.agents.ppo.train` and its evaluator read when the env is
-  wrapped in `VmapWrapper` only: `steps` (episode steps, float), `episode_done` and
-  `episode_metrics` (`sum_reward`, `length`).
+- `outcome`: the `EpisodeOutcome` of the step just taken (gates passed, crash, time-out, lap,
+  times, return, jerk, the episode's stage, truncation), before any reset;
+- Brax's own names, derived from the outcome (envs/outcome.py `brax_info`), which
+  `brax.training.agents.ppo.train` reads: `truncation` (the episode step limit only; a gate-time-
+  budget expiry is a failure, a termination), `steps`, `episode_done` and `episode_metrics`.
 """
 
 from __future__ import annotations
@@ -32,6 +29,7 @@ from icarus_jax.envs.curriculum import scheduled_params
 from icarus_jax.envs.drone import (
     MAX_GATES, ActionMode, Drone, DroneParams, DynamicsScale, quat_to_mat, yaw_to_quat)
 from icarus_jax.envs.observation import OBS_SIZE, observe
+from icarus_jax.envs.outcome import EpisodeOutcome, brax_info
 from icarus_jax.envs.rewards import REWARD_TERMS, RewardParams, shape_reward
 from icarus_jax.envs.smoothing import JerkStats, ema_filter, step_jerk, update_jerk
 from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig, stack_stages
@@ -65,13 +63,25 @@ class RaceState:
     key: jax.Array
 
 
+@struct.dataclass
+class EpisodeStart:
+    """What a new episode starts from: the drone at rest at the course's start, its first
+    observation and its RaceState (course, wind, dynamics). The auto-reset wrapper keeps a pool of
+    these and puts one into a finished env (data fields other than qpos and qvel restart at zero)."""
+
+    qpos: jax.Array  # (7,) position m, quaternion w-x-y-z
+    qvel: jax.Array  # (6,) linear m/s (world), angular rad/s (body)
+    obs: jax.Array  # (OBS_SIZE,)
+    race: RaceState
+
+
 class RacingEnv(Env):
-    """Gate racing for one MJX quadrotor. Build with `make_env`."""
+    """Gate racing for one MJX quadrotor, one episode. Build with `make_env`."""
 
     def __init__(self, stages: tuple[StageConfig, ...] = DEFAULT_STAGES,
                  action_mode: ActionMode | str = ActionMode.CTBR,
                  drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
-                 max_episode_steps: int = 1000, auto_reset: bool = True):
+                 max_episode_steps: int = 1000):
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps={max_episode_steps}: must be >= 1")
         self.stages = tuple(stages)
@@ -80,7 +90,6 @@ class RacingEnv(Env):
         self.params = drone
         self.reward_params = reward
         self.max_episode_steps = int(max_episode_steps)
-        self.auto_reset = auto_reset
         self._data0 = mjx.make_data(self.drone.model)
 
     # -- Brax's Env interface ------------------------------------------------------------
@@ -100,68 +109,34 @@ class RacingEnv(Env):
     def dt(self) -> float:
         return self.params.control_dt_s
 
-    def reset(self, rng: jax.Array, stage: jax.Array | int = 0) -> State:
-        """A new episode on a fresh course of `stage`."""
-        stage = jnp.asarray(stage, jnp.int32)
-        data, race = self._new_episode(rng, stage)
-        obs = self._observe(data, race)
-        zero_f, zero_b = jnp.zeros(()), jnp.zeros((), bool)
-        info = {
-            "stage": stage, "speed_progress": jnp.zeros((), jnp.float32), "race": race,
-            "gates_passed": jnp.zeros((), jnp.int32), "next_gate": jnp.zeros((), jnp.int32),
-            "n_gates": race.course.n_gates, "crashed": zero_b, "timed_out": zero_b,
-            "lap_complete": zero_b, "success": zero_b, "episode_time_s": zero_f,
-            "episode_steps": jnp.zeros((), jnp.int32), "episode_return": zero_f,
-            "jerk_mean": zero_f, "jerk_max": zero_f, "episode_stage": stage,
-            "truncation": zero_f, "final_obs": obs,
-            "steps": zero_f, "episode_done": zero_f,
-            "episode_metrics": {"sum_reward": zero_f, "length": zero_f},
-        }
-        metrics = {f"reward/{k}": zero_f for k in REWARD_TERMS}
-        return State(pipeline_state=data, obs=obs, reward=zero_f, done=zero_f, metrics=metrics, info=info)
+    def reset(self, rng: jax.Array, stage: jax.Array | int = 0,
+              speed_progress: jax.Array | float = 0.0) -> State:
+        """A new episode on a fresh course of `stage`, the scheduler at `speed_progress`."""
+        return self.state_from_start(self.start(rng, stage, speed_progress), speed_progress)
 
     def step(self, state: State, action: jax.Array) -> State:
-        data, race, obs, reward, done, info, terms = self._advance(state, action)
-        if self.auto_reset:
-            key_reset, key = jax.random.split(race.key)
-            new_data, new_race = self._new_episode(key_reset, state.info["stage"])
-            race = race.replace(key=key)
-            new_budget = scheduled_params(self.table, state.info["stage"],
-                                          state.info["speed_progress"]).gate_time_budget
-            new_obs = self._observe(new_data, new_race, new_budget)
-            pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
-            data = data.replace(
-                qpos=pick(new_data.qpos, data.qpos), qvel=pick(new_data.qvel, data.qvel),
-                mocap_pos=pick(new_data.mocap_pos, data.mocap_pos),
-                mocap_quat=pick(new_data.mocap_quat, data.mocap_quat),
-                ctrl=pick(new_data.ctrl, data.ctrl), time=pick(new_data.time, data.time),
-                xfrc_applied=pick(new_data.xfrc_applied, data.xfrc_applied))
-            race = jax.tree_util.tree_map(pick, new_race, race)
-            obs_next = pick(new_obs, obs)
-        else:
-            obs_next = obs
-        info = {**info, "stage": state.info["stage"], "speed_progress": state.info["speed_progress"],
-                "race": race, "final_obs": obs}
+        """One control step of the episode in `state` (stepping on past its end if it has ended)."""
+        data, race, obs, reward, outcome, terms = self._advance(state, action)
+        info = {**state.info, "race": race, "outcome": outcome, **brax_info(outcome)}
         metrics = {f"reward/{k}": v for k, v in terms.items()}
-        return State(pipeline_state=data, obs=obs_next, reward=reward, done=done.astype(jnp.float32),
-                     metrics=metrics, info=info)
+        return State(pipeline_state=data, obs=obs, reward=reward,
+                     done=outcome.done.astype(jnp.float32), metrics=metrics, info=info)
 
-    # -- internals -----------------------------------------------------------------------
-    def _new_episode(self, key: jax.Array, stage: jax.Array,
-                     course: Course | None = None) -> tuple[mjx.Data, RaceState]:
+    # -- episode starts ------------------------------------------------------------------
+    def start(self, key: jax.Array, stage: jax.Array | int,
+              speed_progress: jax.Array | float = 0.0) -> EpisodeStart:
+        """A fresh episode start of `stage`: its course, wind, dynamics and first observation."""
+        stage = jnp.asarray(stage, jnp.int32)
         k_course, k_wind_dir, k_wind_mag, k_dyn, k_next = jax.random.split(key, 5)
         row = self.table.at(stage)
-        if course is None:
-            course = build_gates(row, k_course)
+        course = build_gates(row, k_course)
         angle = jax.random.uniform(k_wind_dir, (), minval=-jnp.pi, maxval=jnp.pi)
         magnitude = jax.random.uniform(k_wind_mag, ()) * row.wind_max_mps * MEAN_WIND_FRACTION
         wind_mean = magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle), 0.0])
         dyn_noise = jax.random.uniform(k_dyn, (3,), minval=-1.0, maxval=1.0) * row.dynamics_noise
         dyn = DynamicsScale(mass=1.0 + dyn_noise[0], thrust=1.0 + dyn_noise[1], drag=1.0 + dyn_noise[2])
         qpos = jnp.concatenate([course.start_pos, yaw_to_quat(course.start_yaw)])
-        data = self._data0.replace(
-            qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel),
-            mocap_pos=course.pos, mocap_quat=jax.vmap(yaw_to_quat)(course.yaw))
+        qvel = jnp.zeros_like(self._data0.qvel)
         # float32, not a weak Python-float type: the state must keep one aval through `step`, or
         # a jitted step fed its own output traces and compiles a second time.
         hover = jnp.full((4,), self.params.hover_motor_thrust_n, jnp.float32)
@@ -173,15 +148,33 @@ class RacingEnv(Env):
             steps=jnp.zeros((), jnp.int32), steps_since_gate=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros(()), jerk=JerkStats.zero(), gate_speed=jnp.zeros((MAX_GATES,)),
             gate_step=jnp.full((MAX_GATES,), -1, jnp.int32), key=k_next)
-        return data, race
+        budget = scheduled_params(self.table, stage, speed_progress).gate_time_budget
+        obs = self._observe(self._data0.replace(qpos=qpos, qvel=qvel), race, budget)
+        return EpisodeStart(qpos=qpos, qvel=qvel, obs=obs, race=race)
 
-    def _observe(self, data: mjx.Data, race: RaceState, budget: jax.Array | None = None) -> jax.Array:
-        if budget is None:
-            budget = self.table.gate_time_budget_entry[race.episode_stage]
+    def state_from_start(self, start: EpisodeStart, speed_progress: jax.Array | float = 0.0) -> State:
+        """The Brax State of an episode about to take its first step from `start`."""
+        data = self.restart_data(self._data0, start)
+        outcome = EpisodeOutcome.start(start.race.course.n_gates, start.race.episode_stage)
+        info = {"speed_progress": jnp.asarray(speed_progress, jnp.float32), "race": start.race,
+                "outcome": outcome, **brax_info(outcome)}
+        zero = jnp.zeros((), jnp.float32)
+        metrics = {f"reward/{k}": zero for k in REWARD_TERMS}
+        return State(pipeline_state=data, obs=start.obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def restart_data(self, data: mjx.Data, start: EpisodeStart) -> mjx.Data:
+        """`data` put back at `start`: pose and velocity from it, controls, applied forces and
+        time at zero. Everything else MJX derives from qpos and qvel at the next step."""
+        return data.replace(qpos=start.qpos, qvel=start.qvel, ctrl=self._data0.ctrl,
+                            xfrc_applied=self._data0.xfrc_applied, time=self._data0.time)
+
+    # -- internals -----------------------------------------------------------------------
+    def _observe(self, data: mjx.Data, race: RaceState, budget: jax.Array) -> jax.Array:
+        qpos, qvel = data.qpos, data.qvel
         return observe(
-            pos=data.qpos[:3], vel=data.qvel[:3], rot=quat_to_mat(data.qpos[3:7]),
-            body_rate=data.qvel[3:6], course=race.course, next_gate=race.gates_passed,
-            prev_raw_action=race.prev_raw, prev_applied_action=race.prev_applied,
+            pos=qpos[:3], vel=qvel[:3], rot=quat_to_mat(qpos[3:7]), body_rate=qvel[3:6],
+            course=race.course, next_gate=race.gates_passed, prev_raw_action=race.prev_raw,
+            prev_applied_action=race.prev_applied,
             motor_thrust_frac=race.motor_thrust / self.params.max_motor_thrust_n,
             steps_since_gate=race.steps_since_gate, gate_time_budget=budget, steps=race.steps)
 
@@ -236,7 +229,6 @@ class RacingEnv(Env):
         time_limit = running & ~budget_expired & (steps >= self.max_episode_steps)
         timed_out = budget_expired | time_limit
         success = lap_complete & ~crashed
-        done = crashed | success | timed_out
 
         g = jnp.clip(next_gate, 0, MAX_GATES - 1)
         gate_pos = course.pos[g]
@@ -261,33 +253,18 @@ class RacingEnv(Env):
             key=key)
         obs = self._observe(data, race, sched.gate_time_budget)
         obs = jnp.where(jnp.isfinite(obs), obs, 0.0)
-        info = {
-            "gates_passed": gates_passed, "next_gate": jnp.minimum(gates_passed, course.n_gates - 1),
-            "n_gates": course.n_gates, "crashed": crashed, "timed_out": timed_out,
-            "lap_complete": lap_complete, "success": success,
-            "episode_time_s": (steps * dt).astype(jnp.float32),
-            "episode_steps": steps, "episode_return": race.episode_return, "jerk_mean": jerk.mean,
-            "jerk_max": jerk.peak, "episode_stage": race.episode_stage,
-            "truncation": time_limit.astype(jnp.float32),
-            "steps": steps.astype(jnp.float32), "episode_done": done.astype(jnp.float32),
-            "episode_metrics": {"sum_reward": race.episode_return, "length": steps.astype(jnp.float32)},
-        }
-        return data, race, obs, reward, done, info, terms
+        outcome = EpisodeOutcome(
+            gates_passed=gates_passed, n_gates=course.n_gates, crashed=crashed, timed_out=timed_out,
+            truncated=time_limit, lap_complete=lap_complete, success=success, episode_steps=steps,
+            episode_time_s=(steps * dt).astype(jnp.float32), episode_return=race.episode_return,
+            jerk_mean=jerk.mean, jerk_max=jerk.peak, episode_stage=race.episode_stage,
+            gate_speed=race.gate_speed, gate_step=race.gate_step)
+        return data, race, obs, reward, outcome, terms
 
 
 def make_env(stages: tuple[StageConfig, ...] = DEFAULT_STAGES, action_mode: ActionMode | str = "ctbr",
              drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
-             max_episode_steps: int = 1000, auto_reset: bool = True) -> RacingEnv:
+             max_episode_steps: int = 1000) -> RacingEnv:
     """Build the racing env (MJX model put on the device once)."""
     return RacingEnv(stages=stages, action_mode=action_mode, drone=drone, reward=reward,
-                     max_episode_steps=max_episode_steps, auto_reset=auto_reset)
-
-
-def set_curriculum(state: State, stage: jax.Array, speed_progress: jax.Array) -> State:
-    """Write the curriculum's stage and scheduler progress into a (batched) state's info."""
-    info = dict(state.info)
-    info["stage"] = jnp.broadcast_to(jnp.asarray(stage, jnp.int32), info["stage"].shape)
-    info["speed_progress"] = jnp.broadcast_to(
-        jnp.asarray(speed_progress, jnp.float32), info["speed_progress"].shape)
-    return state.replace(info=info)
-
+                     max_episode_steps=max_episode_steps)

@@ -38,6 +38,7 @@ from icarus_jax.envs.course import (
     TRACK_ALPHA_GATE_SIZE_M, TRACK_ALPHA_HEIGHT_M, TRACK_ALPHA_N_GATES, TRACK_ALPHA_RADIUS_M)
 from icarus_jax.envs.drone import FLOOR_CLEARANCE_M, MAX_GATES, DroneParams
 from icarus_jax.envs.env import RacingEnv, make_env
+from icarus_jax.envs.wrappers import FreezeOnDone
 from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig
 from icarus_jax.eval.grade import grade as grade_of
 
@@ -85,8 +86,8 @@ def default_seed_base(course: str) -> int:
 @functools.lru_cache(maxsize=8)
 def make_eval_env(course: str = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
                   drone: DroneParams = DroneParams()) -> RacingEnv:
-    """The evaluation env: one stage, no auto-reset (finished episodes are frozen instead)."""
-    return make_env(stages=(course_stage(course),), action_mode=action_mode, auto_reset=False,
+    """The evaluation env: one stage, one episode per env (the rollout freezes finished ones)."""
+    return make_env(stages=(course_stage(course),), action_mode=action_mode,
                     max_episode_steps=max_steps, drone=drone)
 
 
@@ -122,38 +123,27 @@ def _hash_json(obj: Any) -> str:
 
 def _rollout_fn(env: RacingEnv, policy_fn: PolicyFn, max_steps: int, record: bool):
     """A pure function (params, seeds (E,)) -> raw per-episode arrays; jitted by the caller."""
+    step = jax.vmap(FreezeOnDone(env).step)  # a finished episode holds its terminal state
 
     def rollout(params, seeds):
         keys = jax.vmap(jax.random.PRNGKey)(seeds)
         state0 = jax.vmap(env.reset)(keys)
         act = jax.vmap(policy_fn, in_axes=(None, 0))
-        step = jax.vmap(env.step)
 
-        def freeze(done, old, new):
-            # Finished episodes keep their terminal state: the whole state, leaf by leaf.
-            def pick(a, b):
-                return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
-            return jax.tree_util.tree_map(pick, old, new)
+        def body(state, _):
+            state = step(state, act(params, state.obs))
+            return state, (state.pipeline_state.qpos[:, :7] if record else None)
 
-        def body(carry, _):
-            state, done = carry
-            nxt = step(state, act(params, state.obs))
-            state = freeze(done, state, nxt)
-            done = done | (nxt.done > 0)
-            out = state.pipeline_state.qpos[:, :7] if record else None
-            return (state, done), out
-
-        done0 = jnp.zeros(seeds.shape, bool)
-        (final, done), qpos = jax.lax.scan(body, (state0, done0), None, length=max_steps)
-        info, race = final.info, final.info["race"]
+        final, qpos = jax.lax.scan(body, state0, None, length=max_steps)
+        done, outcome = final.done > 0, final.info["outcome"]
         course = state0.info["race"].course
         out = {
-            "done": done, "crashed": info["crashed"] & done, "completed": info["success"] & done,
-            "timed_out": (info["timed_out"] & done) | ~done,
-            "gates_reached": race.gates_passed, "steps": race.steps,
-            "gate_speed": race.gate_speed, "gate_step": race.gate_step,
-            "jerk_mean": race.jerk.mean, "jerk_max": race.jerk.peak,
-            "episode_return": race.episode_return, "final_pos": final.pipeline_state.qpos[:, :3],
+            "done": done, "crashed": outcome.crashed & done, "completed": outcome.success & done,
+            "timed_out": (outcome.timed_out & done) | ~done,
+            "gates_reached": outcome.gates_passed, "steps": outcome.episode_steps,
+            "gate_speed": outcome.gate_speed, "gate_step": outcome.gate_step,
+            "jerk_mean": outcome.jerk_mean, "jerk_max": outcome.jerk_max,
+            "episode_return": outcome.episode_return, "final_pos": final.pipeline_state.qpos[:, :3],
             "gate_pos": course.pos, "gate_yaw": course.yaw, "gate_size": course.size,
             "n_gates": course.n_gates, "start_pos": course.start_pos, "start_yaw": course.start_yaw,
             "bounds_lo": course.bounds_lo, "bounds_hi": course.bounds_hi,

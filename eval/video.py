@@ -1,7 +1,8 @@
 """A video of one evaluation episode, rendered headless with MuJoCo from its saved trajectory.
 
 Rendering happens on the host after the compiled evaluation: for each frame the drone's qpos and
-the gates' mocap poses are set in a `mujoco.MjData` of `envs.drone.mj_model()` and drawn with
+the gates' mocap poses are set in a `mujoco.MjData` of the render model
+(`envs.drone.mj_model(render=True)`: the drone, ten mocap gates and a floor) and drawn with
 `mujoco.Renderer`. MuJoCo picks its OpenGL backend from `MUJOCO_GL` when it is first imported, so
 `configure_headless_gl()` must run before that (the CLI does it first thing): `egl` where libEGL
 loads (GPU machines, and Mesa on CPU-only ones), else `osmesa`. If this process imported MuJoCo
@@ -95,7 +96,7 @@ def render_frames(positions: np.ndarray, quats: np.ndarray, gate_pos: np.ndarray
 
     from icarus_jax.envs.drone import mj_model
 
-    model = mj_model()
+    model = mj_model(render=True)  # the physics model has no geoms or gates to draw
     data = mujoco.MjData(model)
     data.mocap_pos[:] = gate_pos
     data.mocap_quat[:] = _yaw_quats(np.asarray(gate_yaw, np.float64))

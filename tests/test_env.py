@@ -1,4 +1,5 @@
-"""The batched env: Brax's interface, auto-reset, episode ends, NaN safety, no recompiles, stress.
+"""The batched env: Brax's interface, the physics model, auto-reset, episode ends, NaN safety,
+no recompiles, stress.
 
 Most checks read the shared scripted rollout (tests/conftest.py `scripted`): 8 envs, each given
 one thing to do, in one compiled scan. The expectations come from physics and the issue's rules,
@@ -15,12 +16,17 @@ import mujoco
 import numpy as np
 import pytest
 
-from icarus_jax.envs.env import set_curriculum
+from icarus_jax.envs.drone import MAX_GATES, mj_model
+from icarus_jax.envs.outcome import EpisodeOutcome
+from icarus_jax.envs.wrappers import pool_reuse
 
 G = 9.81
 DT = 0.02  # 50 Hz control
 
-REQUIRED_INFO = ("gates_passed", "next_gate", "crashed", "timed_out", "lap_complete", "episode_time_s")
+REQUIRED_OUTCOME = ("gates_passed", "next_gate", "n_gates", "crashed", "timed_out", "truncated",
+                    "lap_complete", "success", "episode_time_s", "episode_steps", "episode_return",
+                    "jerk_mean", "jerk_max", "episode_stage")
+BRAX_INFO = ("truncation", "steps", "episode_done")
 
 
 def _first(flags: np.ndarray) -> int:
@@ -35,9 +41,14 @@ def test_state_has_brax_fields_and_required_info(env, scripted):
     for state in (scripted["initial"], scripted["final"]):
         for field in ("pipeline_state", "obs", "reward", "done", "metrics", "info"):
             assert hasattr(state, field)
-        for key in REQUIRED_INFO + ("stage", "truncation", "jerk_mean", "jerk_max"):
-            assert key in state.info, key
+        outcome = state.info["outcome"]
+        assert isinstance(outcome, EpisodeOutcome)
+        for key in REQUIRED_OUTCOME:
+            assert getattr(outcome, key).shape == (8,), key
+        assert outcome.gate_speed.shape == outcome.gate_step.shape == (8, MAX_GATES)
+        for key in BRAX_INFO + ("speed_progress",):
             assert state.info[key].shape == (8,), key
+        assert set(state.info["episode_metrics"]) == {"sum_reward", "length"}
         assert state.obs.shape == (8, env.observation_size)
         assert state.reward.shape == (8,) and state.done.shape == (8,)
     assert env.observation_size == 73 and env.action_size == 4
@@ -50,15 +61,31 @@ def test_reset_vmapped_over_keys_gives_different_courses(scripted):
     pos = np.asarray(course.pos[:, :3]).reshape(8, -1)
     assert len({tuple(np.round(p, 5)) for p in pos}) == 8
     assert len({tuple(np.round(p, 5)) for p in np.asarray(state.pipeline_state.qpos[:, :3])}) == 8
-    # The gates are mocap bodies: each env's gate poses live in its own MJX data.
-    np.testing.assert_allclose(np.asarray(state.pipeline_state.mocap_pos), np.asarray(course.pos))
 
 
-def test_info_stage_changes_do_not_recompile(env, scripted, rollout, trace_counts):
+def test_physics_model_is_the_drone_alone(env):
+    # One free body with four rotor sites and four motors; the gates are course arrays, not bodies.
+    model = env.drone.model
+    assert (model.nbody, model.njnt, model.nsite, model.nu) == (2, 1, 4, 4)
+    assert model.nmocap == 0 and model.ngeom == 0
+    assert env._data0.mocap_pos.shape == (0, 3)
+    # The render model adds the gates (mocap bodies), the floor and the drone's geoms around the
+    # same drone: its mass, inertia and motors are the physics model's.
+    physics, render = mj_model(env.params), mj_model(env.params, render=True)
+    assert render.nmocap == MAX_GATES and render.ngeom > 0
+    np.testing.assert_array_equal(render.body_mass[1], physics.body_mass[1])
+    np.testing.assert_array_equal(render.body_inertia[1], physics.body_inertia[1])
+    np.testing.assert_array_equal(render.actuator_gear, physics.actuator_gear)
+    np.testing.assert_array_equal(render.site_pos, physics.site_pos)
+    assert render.nq == physics.nq == 7
+
+
+def test_stage_change_reaches_resets_without_recompiling(scripted, rollout, refresh, trace_counts):
     assert trace_counts["rollout"] == 1  # the scripted run traced the shared rollout once
-    # Continue from the run's own output (its avals must be stable) with another stage and
-    # scheduler progress written by the trainer's path.
-    state = set_curriculum(scripted["final"], 2, 0.3)
+    # Continue from the run's own output (its avals must be stable) with a pool refreshed for
+    # another stage and scheduler progress, as the training step does once per iteration.
+    state = refresh(scripted["final"], 2, 0.3)
+    np.testing.assert_allclose(np.asarray(state.info["speed_progress"]), 0.3)
     actions = jnp.zeros(scripted["actions"].shape).at[:, :, 0].set(-1.0)  # the same shape
     final, rec = rollout(state, actions)
     assert trace_counts["rollout"] == 1
@@ -67,13 +94,17 @@ def test_info_stage_changes_do_not_recompile(env, scripted, rollout, trace_count
     assert done.any()
     np.testing.assert_array_equal(np.asarray(rec["reset_n_gates"])[done], 10)
     np.testing.assert_array_equal(np.asarray(rec["reset_episode_stage"])[done], 2)
+    # Fresh starts: none of them is one the first run handed out.
+    before = {tuple(np.round(p, 5)) for p in scripted["records"]["reset_start_pos"][scripted["records"]["done"] > 0]}
+    after = {tuple(np.round(p, 5)) for p in np.asarray(rec["reset_start_pos"])[done]}
+    assert not before & after
 
 
 # -- episode ends ----------------------------------------------------------------------------
 
 def test_motors_off_hits_the_floor_as_a_crash(scripted):
     rec, script = scripted["records"], scripted["script"]
-    for name in ("fall_stage1", "fall_stage2"):
+    for name in ("fall", "fall_too"):
         i = script[name]
         t = _first(rec["done"][:, i] > 0)
         assert t >= 0
@@ -90,30 +121,37 @@ def test_motors_off_hits_the_floor_as_a_crash(scripted):
         assert rec["reward/crash"][t, i] < -1.0
 
 
-def test_auto_reset_builds_a_new_course_for_info_stage(scripted):
+def test_auto_reset_takes_the_pools_starts_in_order(scripted):
     rec, script, initial = scripted["records"], scripted["script"], scripted["initial"]
-    course0 = initial.info["race"].course
-    for name, stage, n_gates in (("fall_stage1", 1, 5), ("fall_stage2", 2, 10)):
-        i = script[name]
-        resets = np.flatnonzero(rec["done"][:, i] > 0)
-        assert len(resets) >= 3  # falls every ~0.6 s
-        for t in resets:
-            assert rec["n_gates"][t, i] == (3 if t == resets[0] else n_gates)  # the episode that ended
-            assert rec["reset_n_gates"][t, i] == n_gates  # the one that starts
-            assert rec["reset_episode_stage"][t, i] == stage
-            assert rec["race_steps"][t, i] == 0
-            # The drone is put back at the new course's start, at rest.
-            np.testing.assert_allclose(rec["qpos"][t, i, :3], rec["reset_start_pos"][t, i], atol=1e-6)
-            np.testing.assert_allclose(rec["qvel"][t, i], 0.0, atol=1e-6)
-            # The observation is the new episode's; the old one is kept for bootstrapping.
-            assert not np.allclose(rec["obs"][t, i], rec["final_obs"][t, i])
-        # Every reset draws a fresh course: no replay of the first state or of an earlier reset.
-        starts = [tuple(np.round(rec["reset_start_pos"][t, i], 5)) for t in resets]
-        starts.append(tuple(np.round(np.asarray(initial.info["race"].course.start_pos[i]), 5)))
-        assert len(set(starts)) == len(starts)
-        gates = [tuple(np.round(rec["reset_gate_pos"][t, i, 0], 5)) for t in resets]
-        gates.append(tuple(np.round(np.asarray(course0.pos[i, 0]), 5)))
-        assert len(set(gates)) == len(gates)
+    pool = initial.info["reset_pool"]  # 8 stage-1 starts, drawn before the run (no refresh in it)
+    size = pool.starts.obs.shape[0]
+    starts = jax.tree_util.tree_map(np.asarray, pool.starts)
+    done = rec["done"] > 0
+    steps, envs = np.nonzero(done)  # the finishers in time order, within a step in batch order
+    assert len(steps) > size  # more resets than starts: the pool wraps around
+    for k, (t, i) in enumerate(zip(steps, envs)):
+        j = k % size  # the k-th env to finish takes entry k mod P
+        np.testing.assert_array_equal(rec["reset_start_pos"][t, i], starts.race.course.start_pos[j])
+        np.testing.assert_array_equal(rec["reset_gate_pos"][t, i], starts.race.course.pos[j])
+        assert rec["reset_episode_stage"][t, i] == scripted["stage"] and rec["reset_n_gates"][t, i] == 5
+        assert rec["race_steps"][t, i] == 0
+        # The drone is put back at the new course's start, at rest, and observes the new episode;
+        # the old episode's last observation is kept for bootstrapping.
+        np.testing.assert_allclose(rec["qpos"][t, i, :3], rec["reset_start_pos"][t, i], atol=1e-6)
+        np.testing.assert_allclose(rec["qvel"][t, i], 0.0, atol=1e-6)
+        np.testing.assert_array_equal(rec["obs"][t, i], starts.obs[j])
+        assert not np.allclose(rec["obs"][t, i], rec["final_obs"][t, i])
+    # The outcome is the episode that ended: the initial stage-0 course (3 gates), then stage 1's.
+    for i in (script["fall"], script["fall_too"]):
+        ends = np.flatnonzero(done[:, i])
+        assert len(ends) >= 3  # falls every ~0.6 s
+        np.testing.assert_array_equal(rec["n_gates"][ends, i], [3] + [5] * (len(ends) - 1))
+        np.testing.assert_array_equal(rec["episode_stage"][ends, i], [0] + [1] * (len(ends) - 1))
+    # The pool's starts are distinct draws, and the resets beyond them are counted as reuse.
+    assert len({tuple(np.round(p, 5)) for p in starts.race.course.start_pos}) == size
+    assert rec["pool_used"][-1] == len(steps)
+    used, reused = pool_reuse(scripted["final"])
+    assert int(used) == len(steps) and int(reused) == len(steps) - size
 
 
 def _budget_end(env) -> int:
@@ -204,27 +242,25 @@ def test_256_envs_1000_random_steps_stay_finite(random_rollout_256):
 
 
 @pytest.mark.timeout(240, method="thread")  # a deadlock inside XLA cannot be interrupted by a signal
-def test_stress_large_batch_does_not_hang(env, reset_pool, random_rollout):
+def test_stress_large_batch_does_not_hang(env, reset_batch, random_rollout):
     # MJX on jax 0.10 CPU can deadlock in LAPACK's Cholesky at large batches with a dense
     # Jacobian; the MJCF asks for a sparse one. Check the compiled model has it, then step a big batch.
     assert env.drone.model.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
-    assert reset_pool.obs.shape[0] == 4096
-    final, stats = random_rollout(reset_pool, jax.random.PRNGKey(6), 20)
+    assert reset_batch.obs.shape[0] == 4096
+    final, stats = random_rollout(reset_batch, jax.random.PRNGKey(6), 1, 20)
     assert bool(stats["state_finite"])
     assert np.all(np.isfinite(np.asarray(final.obs)))
 
 
-def test_episode_step_limit_is_a_truncation():
+def test_episode_step_limit_is_a_truncation(short_step):
     # The step limit of training is a time limit: the episode could have gone on, so its value
     # bootstraps (truncation 1), unlike a budget expiry or a crash.
-    from icarus_jax.envs import make_env
-
-    short = make_env(max_episode_steps=3)
-    step = jax.jit(short.step)
+    short, step = short_step
     state = short.reset(jax.random.PRNGKey(3))
     for _ in range(3):
         assert float(state.done) == 0.0
         state = step(state, jnp.zeros(4))
-    assert float(state.done) == 1.0 and bool(state.info["timed_out"])
-    assert not bool(state.info["crashed"])
+    outcome = state.info["outcome"]
+    assert float(state.done) == 1.0 and bool(outcome.timed_out) and bool(outcome.truncated)
+    assert not bool(outcome.crashed)
     assert float(state.info["truncation"]) == 1.0

@@ -215,12 +215,12 @@ def test_training_and_evaluation_observe_the_same_state_alike(env, scripted):
 
     eval_env = make_eval_env()
     assert eval_env.max_episode_steps != env.max_episode_steps
-    state = jax.tree_util.tree_map(lambda x: x[0], scripted["final"])
-    race = state.info["race"]
+    first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
+    data, race = first(scripted["final"].pipeline_state), first(scripted["final"].info["race"])
     race = race.replace(steps=jnp.int32(137), steps_since_gate=jnp.int32(41))
     budget = jnp.float32(180.0)
-    got_train = np.asarray(env._observe(state.pipeline_state, race, budget))
-    got_eval = np.asarray(eval_env._observe(state.pipeline_state, race, budget))
+    got_train = np.asarray(env._observe(data, race, budget))
+    got_eval = np.asarray(eval_env._observe(data, race, budget))
     np.testing.assert_array_equal(got_train, got_eval)
     a, _ = OBS_LAYOUT["gate_timer"]
     assert got_train[a] == pytest.approx((180 - 41) / 300)

@@ -141,7 +141,7 @@ def test_compiles_once_across_iterations_and_promotions(tiny_chunk):
     ts = ts.replace(curriculum=cur.replace(window=jnp.ones_like(cur.window), window_count=jnp.asarray(10**6, jnp.int32)))
     ts, m = chunk(ts)
     assert int(ts.curriculum.stage) == 1
-    assert int(ts.env_state.info["stage"][0]) == 1  # the stage reaches the env as data
+    assert int(ts.env_state.info["reset_pool"].stage) == 1  # the stage reaches the env as data
     for _ in range(2):
         ts, m = chunk(ts)
     assert chunk._cache_size() == size

@@ -19,7 +19,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from icarus_jax.config import ConfigError, TrainConfig
 from icarus_jax.envs.curriculum import CurriculumState, init_curriculum, success_rate, update_curriculum
-from icarus_jax.envs.env import RacingEnv, set_curriculum
+from icarus_jax.envs.env import RacingEnv
+from icarus_jax.envs.outcome import EpisodeOutcome
+from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size, pool_reuse
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
 from icarus_jax.train.networks import Networks, Params, bounded_log_std, make_networks, sample_action
@@ -32,7 +34,7 @@ DATA_AXIS = "data"
 class TrainState:
     params: Params
     opt_state: optax.OptState
-    env_state: State  # batched over num_envs
+    env_state: State  # batched over num_envs (AutoResetWrapper's state; its reset pool unbatched)
     curriculum: CurriculumState
     key: jax.Array
     iteration: jax.Array  # () int32 training iterations done
@@ -47,17 +49,8 @@ class Transition:
     value: jax.Array
     reward: jax.Array
     done: jax.Array
-    truncation: jax.Array
-    final_obs: jax.Array
-    success: jax.Array
-    crashed: jax.Array
-    timed_out: jax.Array
-    gates_passed: jax.Array
-    n_gates: jax.Array
-    episode_return: jax.Array
-    episode_steps: jax.Array
-    jerk_mean: jax.Array
-    episode_stage: jax.Array
+    final_obs: jax.Array  # the observation before any auto-reset, for bootstrapping
+    outcome: EpisodeOutcome  # of the step taken, before any auto-reset
     terms: dict
 
 
@@ -87,11 +80,16 @@ def init_train_state(config: TrainConfig, env: RacingEnv) -> TrainState:
     _, params = make_networks(env.observation_size, env.action_size, config.hidden, k_net,
                               config.init_log_std)
     optimizer = make_optimizer(config)
-    env_state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_env, config.num_envs))
+    env_state = jax.jit(batch_env(config, env).reset)(jax.random.split(k_env, config.num_envs))
     ts = TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,
                       curriculum=init_curriculum(env.table), key=key,
                       iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
     return unalias(ts)
+
+
+def batch_env(config: TrainConfig, env: RacingEnv) -> AutoResetWrapper:
+    """The training batch: `env` vmapped over `config.num_envs`, auto-reset from a pool of starts."""
+    return AutoResetWrapper(env, default_pool_size(config.num_envs))
 
 
 def unalias(tree):
@@ -107,7 +105,7 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
 def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState], tuple[TrainState, dict]]:
     """One PPO iteration as a pure function of the TrainState."""
     nets, optimizer = build(config, env)
-    step_env = jax.vmap(env.step)
+    batch = batch_env(config, env)
     table = env.table
     n_samples = config.steps_per_iteration
 
@@ -117,15 +115,11 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         obs = env_state.obs
         action, u, log_prob = sample_action(nets, params, obs, k_act)
         value = nets.value_fn(params, obs)
-        nxt = step_env(env_state, action)
-        info = nxt.info
+        nxt = batch.step(env_state, action)
         tr = Transition(
             obs=obs, u=u, log_prob=log_prob, value=value, reward=nxt.reward * config.reward_scale,
-            done=nxt.done, truncation=info["truncation"], final_obs=info["final_obs"],
-            success=info["success"], crashed=info["crashed"], timed_out=info["timed_out"],
-            gates_passed=info["gates_passed"], n_gates=info["n_gates"],
-            episode_return=info["episode_return"], episode_steps=info["episode_steps"],
-            jerk_mean=info["jerk_mean"], episode_stage=info["episode_stage"], terms=nxt.metrics)
+            done=nxt.done, final_obs=nxt.info["final_obs"], outcome=nxt.info["outcome"],
+            terms=nxt.metrics)
         return (nxt, params, key), tr
 
     def sgd_epoch(carry, _):
@@ -152,7 +146,9 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
     def train_step(ts: TrainState) -> tuple[TrainState, dict]:
         key, k_roll, k_sgd = jax.random.split(ts.key, 3)
         cur = ts.curriculum
-        env_state = set_curriculum(ts.env_state, cur.stage, cur.speed_progress)
+        # The stage reaches the env as data: this iteration's resets start from a pool drawn
+        # for the curriculum's stage, and every env runs at its scheduler progress.
+        env_state = batch.refresh(ts.env_state, cur.stage, cur.speed_progress)
         (env_state, _, _), tr = jax.lax.scan(
             rollout_step, (env_state, ts.params, k_roll), None, length=config.unroll_length)
 
@@ -161,10 +157,12 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
             done, success, stage = xs
             return update_curriculum(c, table, done > 0, success, episode_stage=stage), None
 
-        cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, tr.success, tr.episode_stage))
+        out = tr.outcome
+        cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, out.success, out.episode_stage))
 
         next_values = nets.value_fn(ts.params, tr.final_obs)
-        advantages, targets = compute_gae(tr.reward, tr.value, next_values, tr.done, tr.truncation,
+        advantages, targets = compute_gae(tr.reward, tr.value, next_values, tr.done,
+                                          out.truncated.astype(jnp.float32),
                                           config.gamma, config.gae_lambda)
         flat = lambda x: x.reshape((n_samples,) + x.shape[2:])  # noqa: E731
         batch = Batch(obs=flat(tr.obs), u=flat(tr.u), log_prob=flat(tr.log_prob),
@@ -173,18 +171,21 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
             sgd_epoch, (ts.params, ts.opt_state, k_sgd, batch), None, length=config.update_epochs)
 
         done = tr.done > 0
+        resets, reused = pool_reuse(env_state)
         metrics = {k: jnp.mean(v) for k, v in parts.items()}
         metrics.update({
             "reward/total": jnp.mean(tr.reward),
             "episodes": jnp.sum(done.astype(jnp.float32)),
-            "episode/success": _masked_mean(tr.success.astype(jnp.float32), done),
-            "episode/crashed": _masked_mean(tr.crashed.astype(jnp.float32), done),
-            "episode/timed_out": _masked_mean(tr.timed_out.astype(jnp.float32), done),
-            "episode/gates_passed": _masked_mean(tr.gates_passed.astype(jnp.float32), done),
-            "episode/gate_fraction": _masked_mean(tr.gates_passed / jnp.maximum(tr.n_gates, 1), done),
-            "episode/return": _masked_mean(tr.episode_return, done),
-            "episode/length_steps": _masked_mean(tr.episode_steps.astype(jnp.float32), done),
-            "episode/jerk_mean": _masked_mean(tr.jerk_mean, done),
+            "episode/success": _masked_mean(out.success.astype(jnp.float32), done),
+            "episode/crashed": _masked_mean(out.crashed.astype(jnp.float32), done),
+            "episode/timed_out": _masked_mean(out.timed_out.astype(jnp.float32), done),
+            "episode/gates_passed": _masked_mean(out.gates_passed.astype(jnp.float32), done),
+            "episode/gate_fraction": _masked_mean(out.gates_passed / jnp.maximum(out.n_gates, 1), done),
+            "episode/return": _masked_mean(out.episode_return, done),
+            "episode/length_steps": _masked_mean(out.episode_steps.astype(jnp.float32), done),
+            "episode/jerk_mean": _masked_mean(out.jerk_mean, done),
+            # Resets beyond the pool's size took a start another env had this iteration.
+            "reset/pool_reuse": reused.astype(jnp.float32) / jnp.maximum(resets, 1).astype(jnp.float32),
             "curriculum/stage": cur.stage.astype(jnp.float32),
             "curriculum/success_rate": success_rate(cur, table),
             "curriculum/speed_progress": cur.speed_progress,
@@ -214,10 +215,15 @@ def make_mesh(devices: str = "1") -> Mesh | None:
 def state_shardings(ts: TrainState, mesh: Mesh):
     """Env batch split over the mesh's data axis; parameters, optimizer, curriculum replicated.
 
-    XLA then inserts the all-reduce of gradients and metrics itself."""
+    XLA then inserts the all-reduce of gradients and metrics itself. The reset pool is replicated:
+    any env may take any of its starts."""
     batched = NamedSharding(mesh, P(DATA_AXIS))
     replicated = NamedSharding(mesh, P())
-    env_sh = jax.tree_util.tree_map(lambda x: batched if np.ndim(x) else replicated, ts.env_state)
+    info = dict(ts.env_state.info)
+    pool = info.pop(POOL_KEY)
+    env_sh = jax.tree_util.tree_map(lambda x: batched if np.ndim(x) else replicated,
+                                    ts.env_state.replace(info=info))
+    env_sh = env_sh.replace(info={**env_sh.info, POOL_KEY: jax.tree_util.tree_map(lambda _: replicated, pool)})
     rest = jax.tree_util.tree_map(lambda _: replicated, ts.replace(env_state=None))
     return rest.replace(env_state=env_sh)
 

@@ -1,0 +1,70 @@
+"""The outcome of one env step as one typed struct: what training, the curriculum, evaluation and
+Brax's trainer read about an episode, instead of string-keyed copies of it.
+
+The env writes it into `State.info["outcome"]` on every step, before any reset, so the step on
+which an episode ends carries that episode's outcome even when an auto-reset has already put the
+next episode in the state. `brax_info` derives the few names Brax's own PPO reads from it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from icarus_jax.envs.drone import MAX_GATES
+
+
+@struct.dataclass
+class EpisodeOutcome:
+    """One step's view of its episode (shapes for one env; a batch adds a leading axis)."""
+
+    gates_passed: jax.Array  # () int32 gates passed in order so far
+    n_gates: jax.Array  # () int32 gates in this course
+    crashed: jax.Array  # () bool gate frame, floor, out of bounds or non-finite physics
+    timed_out: jax.Array  # () bool the gate time budget expired or the step limit was reached
+    truncated: jax.Array  # () bool the step limit only: a time limit whose value bootstraps
+    lap_complete: jax.Array  # () bool every gate passed
+    success: jax.Array  # () bool lap complete without a crash
+    episode_steps: jax.Array  # () int32 control steps so far
+    episode_time_s: jax.Array  # () float32 s
+    episode_return: jax.Array  # () float32 sum of rewards so far
+    jerk_mean: jax.Array  # () float32 mean action jerk so far
+    jerk_max: jax.Array  # () float32 largest action jerk so far
+    episode_stage: jax.Array  # () int32 the curriculum stage this episode's course was drawn for
+    gate_speed: jax.Array  # (MAX_GATES,) m/s at each passage, 0 until passed
+    gate_step: jax.Array  # (MAX_GATES,) int32 control step of each passage, -1 until passed
+
+    @property
+    def done(self) -> jax.Array:
+        """The episode ended on this step (a crash, a complete lap, or a time-out)."""
+        return self.crashed | self.success | self.timed_out
+
+    @property
+    def next_gate(self) -> jax.Array:
+        """Index of the gate the drone flies at (the last one once the lap is complete)."""
+        return jnp.minimum(self.gates_passed, self.n_gates - 1)
+
+    @classmethod
+    def start(cls, n_gates: jax.Array, episode_stage: jax.Array) -> "EpisodeOutcome":
+        """The outcome of an episode that has not taken a step yet."""
+        zero_b, zero_f, zero_i = jnp.zeros((), bool), jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32)
+        return cls(
+            gates_passed=zero_i, n_gates=jnp.asarray(n_gates, jnp.int32), crashed=zero_b,
+            timed_out=zero_b, truncated=zero_b, lap_complete=zero_b, success=zero_b,
+            episode_steps=zero_i, episode_time_s=zero_f, episode_return=zero_f, jerk_mean=zero_f,
+            jerk_max=zero_f, episode_stage=jnp.asarray(episode_stage, jnp.int32),
+            gate_speed=jnp.zeros((MAX_GATES,), jnp.float32),
+            gate_step=jnp.full((MAX_GATES,), -1, jnp.int32))
+
+
+def brax_info(outcome: EpisodeOutcome) -> dict:
+    """The info entries `brax.training.agents.ppo.train` reads (`truncation` bootstraps the value,
+    `episode_done` and `episode_metrics` feed its training-metrics logger), all float32."""
+    length = outcome.episode_steps.astype(jnp.float32)
+    return {
+        "truncation": outcome.truncated.astype(jnp.float32),
+        "steps": length,
+        "episode_done": outcome.done.astype(jnp.float32),
+        "episode_metrics": {"sum_reward": outcome.episode_return, "length": length},
+    }

@@ -1,0 +1,119 @@
+"""Episode bookkeeping around the one-episode racing env, the brax/mujoco_playground way.
+
+- `AutoResetWrapper` (training): a batched env whose finished episodes start again at once, from
+  a pool of P fresh episode starts drawn for the curriculum's current stage. The trainer redraws
+  the pool once per iteration (`refresh`, which carries the stage and the speed scheduler's
+  progress), so a reset costs a gather, not a new course, wind and observation for every env at
+  every step. Within one iteration the k-th env to finish takes pool entry (offset + k) mod P:
+  starts are distinct until P resets have happened since the refresh, and `pool_reuse` counts
+  the resets beyond that.
+- `FreezeOnDone` (evaluation): a finished episode holds its terminal state, so the last state of
+  a fixed-length rollout is every episode's end.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State, Wrapper
+from flax import struct
+
+from icarus_jax.envs.env import EpisodeStart, RacingEnv
+
+POOL_KEY = "reset_pool"
+POOL_FRACTION = 4  # default pool: one start per this many envs (bench/env_throughput.py --pool)
+_POOL_STREAM = 0x5EED  # folds the pool's key out of the first env's, apart from its own draws
+
+
+@struct.dataclass
+class ResetPool:
+    """Episode starts for the envs that finish before the next refresh (unbatched fields)."""
+
+    starts: EpisodeStart  # (P, ...) drawn for `stage` at `speed_progress`
+    stage: jax.Array  # () int32 the curriculum stage the starts were drawn for
+    used: jax.Array  # () int32 resets taken from this pool since it was drawn
+    key: jax.Array  # the next refresh's draw
+
+    @property
+    def size(self) -> int:
+        return self.starts.obs.shape[0]
+
+
+def default_pool_size(num_envs: int) -> int:
+    return max(1, num_envs // POOL_FRACTION)
+
+
+def _where(done: jax.Array, a, b):
+    """Leaf by leaf `a` where `done` (a leading-axis mask), else `b`."""
+    def pick(x, y):
+        return jnp.where(done.reshape(done.shape + (1,) * (x.ndim - done.ndim)), x, y)
+    return jax.tree_util.tree_map(pick, a, b)
+
+
+class AutoResetWrapper(Wrapper):
+    """Batched training env: vmaps the racing env over the batch and restarts finished episodes
+    from a pool of starts of the current stage. `State.info[POOL_KEY]` holds the pool (its leaves
+    are not batched), `info["final_obs"]` the observation before any reset (for bootstrapping)."""
+
+    def __init__(self, env: RacingEnv, pool_size: int):
+        super().__init__(env)
+        if pool_size < 1:
+            raise ValueError(f"pool_size={pool_size}: must be >= 1")
+        self.pool_size = int(pool_size)
+        self._step = jax.vmap(env.step)
+
+    def reset(self, rng: jax.Array, stage: jax.Array | int = 0,
+              speed_progress: jax.Array | float = 0.0) -> State:
+        """`rng` (B, 2): one fresh episode per env of `stage`, and a pool drawn for it."""
+        state = jax.vmap(lambda k: self.env.reset(k, stage, speed_progress))(rng)
+        key = jax.random.fold_in(rng[0], _POOL_STREAM)
+        pool = self._draw(key, stage, speed_progress)
+        info = {**state.info, "final_obs": state.obs, POOL_KEY: pool}
+        return state.replace(info=info)
+
+    def refresh(self, state: State, stage: jax.Array | int, speed_progress: jax.Array | float) -> State:
+        """A new pool for `stage`, and `speed_progress` for every env (once per iteration)."""
+        info = dict(state.info)
+        info[POOL_KEY] = self._draw(info[POOL_KEY].key, stage, speed_progress)
+        info["speed_progress"] = jnp.broadcast_to(jnp.asarray(speed_progress, jnp.float32),
+                                                  info["speed_progress"].shape)
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        info = dict(state.info)
+        pool: ResetPool = info.pop(POOL_KEY)
+        nxt = self._step(state.replace(info=info), action)
+        done = nxt.done > 0
+        # The k-th env to finish (in batch order) takes entry (used + k) mod P.
+        rank = jnp.cumsum(done.astype(jnp.int32)) - 1
+        start = jax.tree_util.tree_map(lambda x: x[(pool.used + rank) % self.pool_size], pool.starts)
+        race = nxt.info["race"]
+        # Each env keeps its own key stream, so two envs given the same start still differ (gusts).
+        start = start.replace(race=start.race.replace(key=race.key))
+        restarted = jax.vmap(self.env.restart_data)(nxt.pipeline_state, start)
+        info = {**nxt.info, "race": _where(done, start.race, race), "final_obs": nxt.obs,
+                POOL_KEY: pool.replace(used=pool.used + jnp.sum(done.astype(jnp.int32)))}
+        return nxt.replace(pipeline_state=_where(done, restarted, nxt.pipeline_state),
+                           obs=_where(done, start.obs, nxt.obs), info=info)
+
+    def _draw(self, key: jax.Array, stage, speed_progress) -> ResetPool:
+        key, k_draw = jax.random.split(key)
+        keys = jax.random.split(k_draw, self.pool_size)
+        starts = jax.vmap(lambda k: self.env.start(k, stage, speed_progress))(keys)
+        return ResetPool(starts=starts, stage=jnp.asarray(stage, jnp.int32),
+                         used=jnp.zeros((), jnp.int32), key=key)
+
+
+def pool_reuse(state: State) -> tuple[jax.Array, jax.Array]:
+    """(resets since the last refresh, how many of them reused a start already given out)."""
+    pool: ResetPool = state.info[POOL_KEY]
+    return pool.used, jnp.maximum(pool.used - pool.size, 0)
+
+
+class FreezeOnDone(Wrapper):
+    """Evaluation: once an episode has ended, `step` returns its terminal state unchanged (every
+    leaf), so a fixed-length rollout ends with each episode's last state. Works on one env or on
+    a batch (`done` of any leading shape)."""
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return _where(state.done > 0, state, self.env.step(state, action))
