@@ -2,7 +2,11 @@
 
 `init_curriculum` / `update_curriculum` are a pure pair (optax style). The rolling window is a
 ring buffer of the last `promotion_window` episode outcomes of the current stage; any number of
-envs may finish in one step (only the last `window` of them, in env order, can stay).
+envs may finish in one call (only the last `window` of them, in order, can stay). The trainer
+calls it once per env step (the seed's rule) or once per iteration with the iteration's outcomes
+in time order (`train.step`), and may widen every stage's window to the batch (`widen_windows`),
+so that the promotion test does not depend on how many envs finish per step. A stage whose full
+window falls below a demotion threshold, long enough after its promotion, goes back one stage.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ class CurriculumState:
     successes_total: jax.Array  # () int32
     episodes_in_stage: jax.Array  # () int32
     promotions: jax.Array  # () int32
+    demotions: jax.Array  # () int32
     speed_progress: jax.Array  # () float32 in [0, 1]: where the scheduler stands in this stage
 
 
@@ -42,7 +47,16 @@ def init_curriculum(table: StageTable, start_stage: int = 0) -> CurriculumState:
     return CurriculumState(
         stage=jnp.asarray(start_stage, jnp.int32), window=jnp.zeros((max_window,), jnp.float32),
         window_pos=zero, window_count=zero, episodes_total=zero, successes_total=zero,
-        episodes_in_stage=zero, promotions=zero, speed_progress=jnp.zeros((), jnp.float32))
+        episodes_in_stage=zero, promotions=zero, demotions=zero, speed_progress=jnp.zeros((), jnp.float32))
+
+
+def widen_windows(table: StageTable, min_window: int) -> StageTable:
+    """`table` with every stage's promotion window at least `min_window` outcomes.
+
+    With thousands of envs, 100 outcomes arrive within one or two env steps: a window of the
+    batch's size (or more) spans several steps of learning, whatever the batch."""
+    widened = np.maximum(np.asarray(table.promotion_window), int(min_window))
+    return table.replace(promotion_window=jnp.asarray(widened, jnp.int32))
 
 
 def window_size(state: CurriculumState, table: StageTable) -> jax.Array:
@@ -81,15 +95,21 @@ def scheduled_params(table: StageTable, stage: jax.Array, progress: jax.Array) -
 
 
 def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array,
-                      success: jax.Array, episode_stage: jax.Array | None = None) -> CurriculumState:
-    """Record the outcomes of the envs that finished this step (`done`, `success`: (B,) bool),
-    then promote if the full window reaches the stage's threshold. On promotion the window and
-    the speed scheduler start over.
+                      success: jax.Array, episode_stage: jax.Array | None = None, *,
+                      demotion_threshold: float = 0.0, demotion_patience: float = 1.0) -> CurriculumState:
+    """Record the outcomes of the envs that finished (`done`, `success`: (N,) bool, in the order
+    they finished), then promote if the full window reaches the stage's threshold. On promotion
+    the window and the speed scheduler start over.
 
-    `episode_stage` (B,), the stage each finished episode was drawn for (`info["episode_stage"]`),
-    keeps episodes that started before a promotion out of the new stage's window. Without it, a
-    large batch fills the new window within a few steps with the old, easier stage's outcomes
-    and promotes again at once.
+    `episode_stage` (N,), the stage each finished episode was drawn for (`info["episode_stage"]`),
+    keeps episodes of any other stage (started before a promotion or demotion, or mixed in from
+    earlier stages) out of the current stage's window. Without it, a large batch fills the new
+    window within a few steps with the old, easier stage's outcomes and promotes again at once.
+
+    Demotion (off at `demotion_threshold` 0): once the stage has recorded `demotion_patience`
+    windows of its own episodes, a full window whose success rate is below `demotion_threshold`
+    sends the curriculum back one stage, with an empty window and the speed scheduler at the
+    lower stage's entry values.
     """
     w = window_size(state, table)
     finished = done.astype(bool)
@@ -97,7 +117,7 @@ def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array
     n_success = jnp.sum((finished & success.astype(bool)).astype(jnp.int32))
     done = finished if episode_stage is None else finished & (episode_stage == state.stage)
     k = jnp.sum(done.astype(jnp.int32))
-    rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # order of each finisher among this step's
+    rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # order of each finisher among this call's
     keep = done & (rank >= k - w)  # only the last w finishers fit in the window
     slot = jnp.where(keep, (state.window_pos + rank) % w, state.window.shape[0])  # OOB = dropped
     window = state.window.at[slot].set(success.astype(jnp.float32), mode="drop")
@@ -110,10 +130,19 @@ def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array
     threshold = table.promotion_threshold[state.stage]
     last = table.n_stages - 1
     promote = (state.window_count >= w) & (rate >= threshold) & (state.stage < last)
+    patience = jnp.maximum(jnp.ceil(demotion_patience * w).astype(jnp.int32), w)
+    demote = ((state.stage > 0) & (state.episodes_in_stage >= patience) & (rate < demotion_threshold)
+              & ~promote)
     zero = jnp.zeros((), jnp.int32)
-    promoted = state.replace(
-        stage=state.stage + 1, window=jnp.zeros_like(state.window), window_pos=zero,
-        window_count=zero, episodes_in_stage=zero, promotions=state.promotions + 1,
-        speed_progress=jnp.zeros((), jnp.float32))
+
+    def new_stage(stage, promotions, demotions):
+        return state.replace(
+            stage=stage, window=jnp.zeros_like(state.window), window_pos=zero, window_count=zero,
+            episodes_in_stage=zero, promotions=promotions, demotions=demotions,
+            speed_progress=jnp.zeros((), jnp.float32))
+
+    promoted = new_stage(state.stage + 1, state.promotions + 1, state.demotions)
+    demoted = new_stage(state.stage - 1, state.promotions, state.demotions + 1)
     stayed = state.replace(speed_progress=scheduler_progress(rate, threshold))
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(promote, a, b), promoted, stayed)
+    moved = jax.tree_util.tree_map(lambda a, b: jnp.where(promote, a, b), promoted, demoted)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(promote | demote, a, b), moved, stayed)

@@ -6,7 +6,10 @@
   progress), so a reset costs a gather, not a new course, wind and observation for every env at
   every step. Within one iteration the k-th env to finish takes pool entry (offset + k) mod P:
   starts are distinct until P resets have happened since the refresh, and `pool_reuse` counts
-  the resets beyond that.
+  the resets beyond that. With `stage_mix` > 0, each pool entry is instead, with that
+  probability, a start of an earlier stage (uniform among them): old skills keep being trained
+  after a promotion, and those episodes' outcomes never fill the current stage's window (their
+  `episode_stage` differs).
 - `FreezeOnDone` (evaluation): a finished episode holds its terminal state, so the last state of
   a fixed-length rollout is every episode's end.
 """
@@ -23,14 +26,15 @@ from icarus_jax.envs.env import EpisodeStart, RacingEnv
 POOL_KEY = "reset_pool"
 POOL_FRACTION = 4  # default pool: one start per this many envs (bench/env_throughput.py --pool)
 _POOL_STREAM = 0x5EED  # folds the pool's key out of the first env's, apart from its own draws
+_MIX_STREAM = 0x313  # folds the stage-mix draws out of a refresh's key (the starts' draws unchanged)
 
 
 @struct.dataclass
 class ResetPool:
     """Episode starts for the envs that finish before the next refresh (unbatched fields)."""
 
-    starts: EpisodeStart  # (P, ...) drawn for `stage` at `speed_progress`
-    stage: jax.Array  # () int32 the curriculum stage the starts were drawn for
+    starts: EpisodeStart  # (P, ...) drawn for `stage` (or earlier ones, mixed in) at `speed_progress`
+    stage: jax.Array  # () int32 the curriculum stage the pool was drawn for
     used: jax.Array  # () int32 resets taken from this pool since it was drawn
     key: jax.Array  # the next refresh's draw
 
@@ -55,11 +59,14 @@ class AutoResetWrapper(Wrapper):
     from a pool of starts of the current stage. `State.info[POOL_KEY]` holds the pool (its leaves
     are not batched), `info["final_obs"]` the observation before any reset (for bootstrapping)."""
 
-    def __init__(self, env: RacingEnv, pool_size: int):
+    def __init__(self, env: RacingEnv, pool_size: int, stage_mix: float = 0.0):
         super().__init__(env)
         if pool_size < 1:
             raise ValueError(f"pool_size={pool_size}: must be >= 1")
+        if not 0.0 <= stage_mix < 1.0:
+            raise ValueError(f"stage_mix={stage_mix}: must be in [0, 1)")
         self.pool_size = int(pool_size)
+        self.stage_mix = float(stage_mix)
         self._step = jax.vmap(env.step)
 
     def reset(self, rng: jax.Array, stage: jax.Array | int = 0,
@@ -97,10 +104,18 @@ class AutoResetWrapper(Wrapper):
                            obs=_where(done, start.obs, nxt.obs), info=info)
 
     def _draw(self, key: jax.Array, stage, speed_progress) -> ResetPool:
+        stage = jnp.asarray(stage, jnp.int32)
         key, k_draw = jax.random.split(key)
         keys = jax.random.split(k_draw, self.pool_size)
-        starts = jax.vmap(lambda k: self.env.start(k, stage, speed_progress))(keys)
-        return ResetPool(starts=starts, stage=jnp.asarray(stage, jnp.int32),
+        if self.stage_mix > 0:  # settled when building: without mixing, the program is unchanged
+            k_pick, k_which = jax.random.split(jax.random.fold_in(k_draw, _MIX_STREAM))
+            mixed = (jax.random.uniform(k_pick, (self.pool_size,)) < self.stage_mix) & (stage > 0)
+            earlier = jax.random.randint(k_which, (self.pool_size,), 0, jnp.maximum(stage, 1))
+            stages = jnp.where(mixed, earlier, stage)
+            starts = jax.vmap(lambda k, s: self.env.start(k, s, speed_progress))(keys, stages)
+        else:
+            starts = jax.vmap(lambda k: self.env.start(k, stage, speed_progress))(keys)
+        return ResetPool(starts=starts, stage=stage,
                          used=jnp.zeros((), jnp.int32), key=key)
 
 

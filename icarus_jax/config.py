@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from typing import Any
 
 
@@ -35,6 +36,12 @@ class TrainConfig:
     action_mode: str = "ctbr"  # "ctbr" (collective thrust + body rates) or "motors"
     stages: str = "default"  # named stage set (envs.stages)
     max_episode_steps: int = 1000  # control steps (50 Hz)
+    # curriculum decision (each stage's threshold and window: envs.stages)
+    promotion_check: str = "iteration"  # "iteration": one test per iteration; "step": every env step
+    promotion_window_per_env: float = 1.0  # windows hold >= this x num_envs outcomes (0: the stage's)
+    demotion_threshold: float = 0.05  # a full window below this success rate demotes (0: never)
+    demotion_patience: float = 10.0  # windows of a stage's own episodes before it can demote
+    stage_mix: float = 0.0  # fraction of reset-pool starts drawn from earlier stages
     # PPO
     unroll_length: int = 32
     num_minibatches: int = 8
@@ -68,6 +75,11 @@ class TrainConfig:
         return self.steps_per_iteration // self.num_minibatches
 
     @property
+    def min_promotion_window(self) -> int:
+        """Outcomes every stage's window holds at least (`promotion_window_per_env` x num_envs)."""
+        return int(math.ceil(self.promotion_window_per_env * self.num_envs))
+
+    @property
     def num_iterations(self) -> int:
         return max(1, -(-self.total_steps // self.steps_per_iteration))
 
@@ -81,6 +93,13 @@ class TrainConfig:
         from icarus_jax.envs.stages import STAGE_SETS
         need(self.stages in STAGE_SETS, "stages", f"one of {sorted(STAGE_SETS)}")
         need(self.max_episode_steps >= 1, "max_episode_steps", ">= 1")
+        need(self.promotion_check in ("iteration", "step"), "promotion_check", "'iteration' or 'step'")
+        need(0 <= self.promotion_window_per_env <= 64, "promotion_window_per_env", "in [0, 64]")
+        lowest = min(s.promotion_threshold for s in STAGE_SETS[self.stages])
+        need(0 <= self.demotion_threshold < lowest, "demotion_threshold",
+             f"in [0, {lowest}) (below every stage's promotion threshold; 0 disables)")
+        need(1 <= self.demotion_patience <= 1000, "demotion_patience", "in [1, 1000] windows")
+        need(0 <= self.stage_mix <= 0.9, "stage_mix", "in [0, 0.9]")
         need(self.unroll_length >= 1, "unroll_length", ">= 1")
         need(self.num_minibatches >= 1, "num_minibatches", ">= 1")
         need(self.steps_per_iteration % self.num_minibatches == 0, "num_minibatches",
@@ -138,7 +157,9 @@ PRESETS: dict[str, TrainConfig] = {
         total_steps=6_000_000, num_envs=10, unroll_length=2048, num_minibatches=320,
         update_epochs=10, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
         ent_coef=0.01, max_grad_norm=0.5, hidden=(256, 256), iterations_per_chunk=1,
-        checkpoint_every_chunks=10, eval_every_chunks=25),
+        checkpoint_every_chunks=10, eval_every_chunks=25,
+        # the seed's curriculum rule: 100-episode windows tested at every env step, no demotion
+        promotion_check="step", promotion_window_per_env=0.0, demotion_threshold=0.0, stage_mix=0.0),
     # Tiny: finishes in about a minute on a 2-core CPU (tests, CI, the notebook's CI run).
     "smoke": TrainConfig(
         total_steps=64 * 16 * 40, num_envs=64, unroll_length=16, num_minibatches=4, update_epochs=2,

@@ -7,20 +7,15 @@ display the same in Colab, Jupyter and a headless CI kernel whatever matplotlib 
 
 from __future__ import annotations
 
-import contextlib
 import io
 import math
 import os
-import re
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from icarus_jax.progress import read_metrics
-
-_PROGRESS_LINE = re.compile(r"^\[[#-]+\]")  # a ProgressBar line starts with its bar
-
 
 def in_colab() -> bool:
     """Whether this kernel runs in Google Colab."""
@@ -70,63 +65,66 @@ def figure_png(fig) -> bytes:
 
 def curves_image(run_dir: str | os.PathLike):
     """The run's learning curves (from its metrics.jsonl) as an IPython Image, or a note if empty."""
-    from IPython.display import Image, Pretty
+    from IPython.display import Pretty
 
     records = read_metrics(run_dir)
     if not records:
         return Pretty("no metrics yet (the first chunk is compiling)")
-    return Image(data=figure_png(curves_figure(records)), format="png")
+    return png_image(curves_figure(records))
 
 
-class _LiveStream(io.TextIOBase):
-    """Stands in for stdout during training: progress lines update one display in place and
-    redraw the curves (at most every `refresh_s`); any other line passes through."""
+class LiveCurves:
+    """A training callback for notebooks: the progress line in one display updated in place, the
+    learning curves redrawn from the records received (at most every `refresh_s`), and a line
+    per evaluation."""
 
-    def __init__(self, run_dir: Path, refresh_s: float, passthrough):
+    def __init__(self, total_steps: int, refresh_s: float = 5.0, start_steps: int = 0):
         from IPython.display import Pretty, display
 
+        from icarus_jax.progress import ProgressBar
+
         self._pretty = Pretty
-        self.run_dir, self.refresh_s, self.passthrough = run_dir, refresh_s, passthrough
+        self.refresh_s = refresh_s
+        self.bar = ProgressBar(total_steps, start_steps=start_steps, stream=io.StringIO())  # its line only
         self.status = display(Pretty("compiling the training step..."), display_id=True)
         self.curves = display(Pretty(""), display_id=True)
+        self.records: list[dict[str, Any]] = []
         self.last_draw = -math.inf
-        self.pending = ""
 
-    def writable(self) -> bool:
-        return True
+    def __call__(self, env_steps: float, metrics, eval_result) -> None:
+        from icarus_jax.progress import eval_line
 
-    def write(self, text: str) -> int:
-        self.pending += text
-        *lines, self.pending = re.split(r"[\r\n]", self.pending)
-        for line in lines:
-            if _PROGRESS_LINE.match(line):
-                self.status.update(self._pretty(line))
-                if time.monotonic() - self.last_draw >= self.refresh_s:
-                    self.redraw()
-            elif line.strip():
-                self.passthrough.write(line + "\n")
-        return len(text)
+        self.records.extend(getattr(metrics, "records", [dict(metrics)]))
+        self.status.update(self._pretty(self.bar.line(env_steps, metrics)))
+        if eval_result is not None:
+            print(eval_line(metrics, eval_result).strip())
+        if getattr(metrics, "final", False) or time.monotonic() - self.last_draw >= self.refresh_s:
+            self.redraw()
 
     def redraw(self) -> None:
-        self.curves.update(curves_image(self.run_dir))
+        if self.records:
+            self.curves.update(png_image(curves_figure(self.records)))
         self.last_draw = time.monotonic()
 
 
+def png_image(fig):
+    """A matplotlib Figure as an IPython PNG Image."""
+    from IPython.display import Image
+    return Image(data=figure_png(fig), format="png")
+
+
 def train_live(config, run_dir: str | os.PathLike, *, refresh_s: float = 5.0) -> dict:
-    """`icarus_jax.train.loop.train` with its progress line and the learning curves shown live.
+    """`icarus_jax.train.loop.train` with its progress line and the learning curves shown live
+    (a `LiveCurves` callback; nothing is parsed from printed text).
 
     Interrupting the kernel stops training cleanly: the loop finishes its chunk, saves a
     checkpoint and the final policy, and returns results with status "interrupted".
     """
-    from icarus_jax.train.loop import train
+    from icarus_jax.train.loop import total_chunks, train
 
-    run_dir = Path(run_dir)
-    live = _LiveStream(run_dir, refresh_s, passthrough=sys.stdout)
-    try:
-        with contextlib.redirect_stdout(live):
-            results = train(config, run_dir, show_progress=True)
-    finally:
-        live.write("\n")
+    total = total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration
+    live = LiveCurves(total, refresh_s)
+    results = train(config, Path(run_dir), show_progress=False, callbacks=[live])
     live.redraw()
     return results
 

@@ -1,4 +1,8 @@
-"""Progress and metrics reporting between compiled chunks: a progress line, JSONL, TensorBoard."""
+"""Progress and metrics reporting between compiled chunks: a progress line, JSONL, TensorBoard.
+
+Each reporter is a callback of the host loop, `reporter(env_steps, metrics, eval_result)`, where
+`metrics` holds the chunk's last iteration's floats and `metrics.records` every iteration's.
+"""
 
 from __future__ import annotations
 
@@ -63,43 +67,101 @@ class ProgressBar:
             self.stream.write(text + "\n")
         self.stream.flush()
 
+    def __call__(self, env_steps: float, metrics: dict[str, float], eval_result: dict | None) -> None:
+        """The loop's callback: the progress line, and a line per evaluation."""
+        self.update(env_steps, metrics)
+        if eval_result is not None:
+            self.stream.write(eval_line(metrics, eval_result) + "\n")
+            self.stream.flush()
+
     def close(self) -> None:
         if self.tty:
             self.stream.write("\n")
             self.stream.flush()
 
 
+def eval_line(metrics: dict[str, float], eval_result: dict) -> str:
+    kpis = eval_result["kpis"]
+    return (f"\n[eval] iteration {int(metrics.get('iteration', 0))}: grade {kpis.get('grade')} "
+            f"completion {kpis.get('completion_rate', 0):.2f}")
+
+
+class SweepProgressBar(ProgressBar):
+    """The progress line of a seed sweep: called once per seed per chunk (metrics["seed"]), it
+    prints when the last seed has reported, with every seed's stage and the mean success."""
+
+    def __init__(self, total_steps: int, seeds: list[int], start_steps: int = 0, stream: TextIO | None = None):
+        super().__init__(total_steps, start_steps=start_steps, stream=stream)
+        self.seeds = list(seeds)
+        self._chunk: dict[int, dict[str, float]] = {}
+
+    def line(self, steps: float, metrics: dict[str, float]) -> str:
+        per_seed = [self._chunk.get(s, {}) for s in self.seeds]
+        stages = "/".join(str(int(m.get("curriculum/stage", 0))) for m in per_seed)
+        mean = {k: sum(m.get(k, 0.0) for m in per_seed) / max(len(per_seed), 1)
+                for k in ("curriculum/success_rate", "episode/gates_passed", "reward/total")}
+        text = super().line(steps, {**mean, "curriculum/stage": 0})
+        return text.replace("| stage 0 |", f"| {len(self.seeds)} seeds, stages {stages} | mean")
+
+    def __call__(self, env_steps: float, metrics: dict[str, float], eval_result: dict | None) -> None:
+        seed = int(metrics.get("seed", self.seeds[-1]))
+        self._chunk[seed] = dict(metrics)
+        if eval_result is not None:
+            self._chunk[seed]["_eval_grade"] = str(eval_result["kpis"].get("grade", "?"))[0]
+        if seed != self.seeds[-1]:
+            return
+        self.update(env_steps, metrics)
+        grades = [self._chunk.get(s, {}).get("_eval_grade") for s in self.seeds]
+        if any(g is not None for g in grades):
+            self.stream.write(f"\n[eval] iteration {int(metrics.get('iteration', 0))}: grades "
+                              + " ".join(f"seed {s}: {g}" for s, g in zip(self.seeds, grades)) + "\n")
+            self.stream.flush()
+        self._chunk = {}
+
+
 class MetricsLog:
-    """Appends one JSON object per training iteration to metrics.jsonl, and mirrors scalars to
-    TensorBoard event files under tb/ when tensorboardX is installed."""
+    """Appends one JSON object per training iteration to metrics.jsonl."""
 
     def __init__(self, run_dir: str | Path):
         self.path = Path(run_dir) / "metrics.jsonl"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "a", buffering=1)
-        try:
-            from tensorboardX import SummaryWriter
-            self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
-        except ImportError:  # TensorBoard output is optional
-            self._tb = None
 
     def write(self, record: dict[str, Any]) -> None:
         self._file.write(json.dumps(record, default=float) + "\n")
-        if self._tb is not None:
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class TensorBoardLog:
+    """Every iteration's scalars as TensorBoard events under tb/ (a loop callback)."""
+
+    def __init__(self, writer):
+        self._tb = writer
+
+    @classmethod
+    def open(cls, run_dir: str | Path) -> "TensorBoardLog | None":
+        """A writer for `run_dir`/tb, or None when tensorboardX is not installed (it is optional)."""
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            return None
+        return cls(SummaryWriter(str(Path(run_dir) / "tb")))
+
+    def __call__(self, env_steps: float, metrics, eval_result: dict | None) -> None:
+        for record in getattr(metrics, "records", [metrics]):
             step = int(record.get("env_steps", 0))
             for k, v in record.items():
                 if isinstance(v, (int, float)) and k != "env_steps":
                     self._tb.add_scalar(k, v, step)
-
-    def flush(self) -> None:
-        self._file.flush()
-        if self._tb is not None:
-            self._tb.flush()
+        self._tb.flush()
 
     def close(self) -> None:
-        self._file.close()
-        if self._tb is not None:
-            self._tb.close()
+        self._tb.close()
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:

@@ -227,3 +227,180 @@ def test_stage_configs_validate_their_fields():
         stack_stages((dataclasses.replace(DEFAULT_STAGES[0], n_gates=11),))
     with pytest.raises(ValueError, match="promotion_threshold"):
         stack_stages((dataclasses.replace(DEFAULT_STAGES[0], promotion_threshold=1.5),))
+
+
+# -- the batch-independent rule: one test per iteration over a widened window, and demotion ------
+class ReferenceIterationCurriculum:
+    """The iteration rule in plain Python: the current stage's outcomes in time order into a deque
+    of max(stage window, min_window); promotion or demotion tested once per iteration."""
+
+    def __init__(self, min_window: int, demotion_threshold: float, patience: float):
+        self.min_window, self.demotion_threshold, self.patience = min_window, demotion_threshold, patience
+        self.stage = self.promotions = self.demotions = self.in_stage = 0
+        self.window = collections.deque(maxlen=self.size())
+
+    def size(self) -> int:
+        return max(WINDOWS[self.stage], self.min_window)
+
+    def rate(self) -> float:
+        return sum(self.window) / len(self.window) if self.window else 0.0
+
+    def iteration(self, done, success, episode_stage):  # (T, B) arrays, time-major
+        for t in range(done.shape[0]):
+            for b in range(done.shape[1]):
+                if done[t, b] and episode_stage[t, b] == self.stage:
+                    self.window.append(1.0 if success[t, b] else 0.0)
+                    self.in_stage += 1
+        w = self.size()
+        full = len(self.window) == w
+        if full and self.rate() >= THRESHOLDS[self.stage] - 1e-6 and self.stage < len(STAGES) - 1:
+            self.stage, self.promotions = self.stage + 1, self.promotions + 1
+        elif (self.stage > 0 and self.in_stage >= max(int(np.ceil(self.patience * w)), w)
+              and self.rate() < self.demotion_threshold):
+            self.stage, self.demotions = self.stage - 1, self.demotions + 1
+        else:
+            return
+        self.window, self.in_stage = collections.deque(maxlen=self.size()), 0
+
+
+def test_iteration_rule_matches_the_reference():
+    from icarus_jax.envs.curriculum import widen_windows
+
+    min_window, demotion_threshold, patience = 9, 0.35, 1.5
+    table = widen_windows(stack_stages(STAGES), min_window)
+    assert [int(w) for w in table.promotion_window] == [9, 9, 9]  # max(5, 9), max(7, 9), max(4, 9)
+
+    @jax.jit
+    def run(done, success, episode_stage):  # (I, T, B): one curriculum update per iteration
+        def body(state, x):
+            d, s, e = (a.reshape(-1) for a in x)
+            state = update_curriculum(state, table, d, s, e, demotion_threshold=demotion_threshold,
+                                      demotion_patience=patience)
+            return state, (state.stage, state.promotions, state.demotions, success_rate(state, table))
+        return jax.lax.scan(body, init_curriculum(table), (done, success, episode_stage))[1]
+
+    rng = np.random.default_rng(3)
+    n_it, T, B = 120, 4, 6
+    done = rng.random((n_it, T, B)) < 0.3
+    # Success probability switches between phases of mastery and of collapse, so the stream both
+    # promotes and demotes; 10% of episodes carry another stage's label (mixed in or stale).
+    p_success = np.repeat(rng.choice([0.05, 0.95], size=n_it // 10), 10)[:, None, None]
+    success = rng.random((n_it, T, B)) < p_success
+    ref = ReferenceIterationCurriculum(min_window, demotion_threshold, patience)
+    labels, expected = np.zeros((n_it, T, B), np.int32), []
+    for i in range(n_it):
+        other = rng.random((T, B)) < 0.1
+        labels[i] = np.where(other, (ref.stage + 1) % 3, ref.stage)
+        ref.iteration(done[i], success[i], labels[i])
+        expected.append((ref.stage, ref.promotions, ref.demotions, ref.rate()))
+    got = [np.asarray(x) for x in run(jnp.asarray(done), jnp.asarray(success), jnp.asarray(labels))]
+    for i, want in enumerate(expected):
+        assert (int(got[0][i]), int(got[1][i]), int(got[2][i])) == want[:3], i
+        assert float(got[3][i]) == pytest.approx(want[3], abs=1e-6), i
+    assert expected[-1][1] >= 3 and expected[-1][2] >= 2  # both rules were exercised
+
+
+def test_demotion_counted_by_hand(table):
+    # Stage 1: window 7, threshold 0.8. Demotion below 0.3 once 2 windows (14) of its own
+    # episodes are in: 7 failures are not enough, 14 are; a rate of 3/7 = 0.43 never demotes.
+    kw = dict(demotion_threshold=0.3, demotion_patience=2.0)
+    start = init_curriculum(table, start_stage=1)
+    ones = jnp.ones(7, bool)
+    state = update_curriculum(start, table, ones, jnp.zeros(7, bool), **kw)
+    assert int(state.stage) == 1 and int(state.episodes_in_stage) == 7
+    state = update_curriculum(state, table, ones, jnp.zeros(7, bool), **kw)
+    assert int(state.stage) == 0 and int(state.demotions) == 1 and int(state.promotions) == 0
+    assert int(state.window_count) == 0 and int(state.episodes_in_stage) == 0
+    assert float(state.speed_progress) == 0.0  # the scheduler starts stage 0 at its entry values
+    three = jnp.asarray([True, False, True, False, True, False, False])
+    state = start
+    for _ in range(5):
+        state = update_curriculum(state, table, ones, three, **kw)
+    assert int(state.stage) == 1 and int(state.demotions) == 0
+    # 2 of 7 (0.29) is below: demoted once 14 episodes are in.
+    two = jnp.asarray([True, False, True, False, False, False, False])
+    state = update_curriculum(update_curriculum(start, table, ones, two, **kw), table, ones, two, **kw)
+    assert int(state.stage) == 0 and int(state.demotions) == 1
+    # Stage 0 never demotes; threshold 0 (the default) never demotes.
+    zero = update_curriculum(init_curriculum(table), table, jnp.ones(20, bool), jnp.zeros(20, bool), **kw)
+    assert int(zero.stage) == 0 and int(zero.demotions) == 0
+    off = start
+    for _ in range(4):
+        off = update_curriculum(off, table, ones, jnp.zeros(7, bool))
+    assert int(off.stage) == 1
+
+
+def test_mixed_in_episodes_never_fill_the_window(table):
+    # At stage 2, 5 episodes of stages 0 and 1 (mixed in) succeed and 4 of stage 2 fail: only the
+    # 4 count (window 4, threshold 0.7: no promotion past the last stage; rate 0).
+    state = init_curriculum(table, start_stage=2)
+    stages = jnp.asarray([0, 1, 2, 0, 2, 1, 2, 0, 2])
+    success = stages < 2
+    state = update_curriculum(state, table, jnp.ones(9, bool), success, episode_stage=stages)
+    assert int(state.window_count) == 4 and float(success_rate(state, table)) == 0.0
+    assert int(state.episodes_total) == 9 and int(state.successes_total) == 5
+
+
+def _premature_promotions(rule: str, num_envs: int, n_iterations: int, seed: int) -> int:
+    """Promotions of a stage whose true success is 0.7 (threshold 0.8, window 100) in a synthetic
+    stream, starting over after each: every env finishes an episode with probability 1/50 per
+    step, 32 steps an iteration; the rule tests every step ("step") or every iteration."""
+    from icarus_jax.envs.curriculum import widen_windows
+
+    stage = StageConfig(n_gates=3, promotion_window=100, promotion_threshold=0.8)
+    table = stack_stages((stage, dataclasses.replace(stage, n_gates=5)))
+    if rule == "iteration":
+        table = widen_windows(table, num_envs)
+    rng = np.random.default_rng(seed)
+    done = rng.random((n_iterations, 32, num_envs)) < 1 / 50
+    success = rng.random((n_iterations, 32, num_envs)) < 0.7
+    if rule == "iteration":  # one update per iteration, over its outcomes in time order
+        done, success = done.reshape(n_iterations, 1, -1), success.reshape(n_iterations, 1, -1)
+
+    @jax.jit
+    def count(done, success):
+        def body(carry, x):
+            state, n = carry
+            state = update_curriculum(state, table, *x)
+            promoted = state.stage > 0
+            state = jax.tree_util.tree_map(lambda a, b: jnp.where(promoted, a, b), init_curriculum(table), state)
+            return (state, n + promoted.astype(jnp.int32)), None
+        flat = (done.reshape((-1,) + done.shape[2:]), success.reshape((-1,) + success.shape[2:]))
+        return jax.lax.scan(body, (init_curriculum(table), jnp.zeros((), jnp.int32)), flat)[0][1]
+
+    return int(count(jnp.asarray(done), jnp.asarray(success)))
+
+
+def test_iteration_rule_does_not_promote_a_70_percent_stage_by_chance():
+    # 2048 envs finish ~41 episodes a step: the seed's rule (window 100, tested every step) sees a
+    # fresh 100-episode window every 2-3 steps and passes 0.8 by chance (P ~ 0.017 each); a window
+    # of the batch's size (2048 outcomes), tested once an iteration, has P ~ 1e-25.
+    step = _premature_promotions("step", 2048, 16, seed=0)
+    iteration = _premature_promotions("iteration", 2048, 16, seed=0)
+    assert step >= 2, step
+    assert iteration == 0
+
+
+def test_stage_mix_draws_earlier_stages_for_a_fraction_of_the_pool(env):
+    from icarus_jax.envs.wrappers import AutoResetWrapper
+
+    n = 400
+    mixed_draw = jax.jit(AutoResetWrapper(env, n, stage_mix=0.25)._draw)
+    plain_draw = jax.jit(AutoResetWrapper(env, n)._draw)
+    key = jax.random.PRNGKey(11)
+    gates = np.asarray([s.n_gates for s in DEFAULT_STAGES])
+    for stage in (0, 2):
+        pool, plain = mixed_draw(key, stage, 0.5), plain_draw(key, stage, 0.5)
+        drawn = np.asarray(pool.starts.race.episode_stage)
+        assert int(pool.stage) == stage
+        # Each start's course is the one of the stage it is labelled with.
+        np.testing.assert_array_equal(np.asarray(pool.starts.race.course.n_gates), gates[drawn])
+        if stage == 0:  # nothing earlier to mix in
+            assert (drawn == 0).all()
+        else:  # 25% +- 4 sd of a binomial(400) from stages 0 and 1, about half each
+            earlier = drawn < stage
+            assert abs(earlier.mean() - 0.25) < 4 * np.sqrt(0.25 * 0.75 / n), earlier.mean()
+            assert 0.3 < np.mean(drawn[earlier] == 0) < 0.7
+        # The other starts are exactly those of a pool without mixing.
+        keep = drawn == stage
+        np.testing.assert_array_equal(np.asarray(pool.starts.obs)[keep], np.asarray(plain.starts.obs)[keep])

@@ -131,7 +131,7 @@ def test_same_seed_same_parameters(tiny_chunk):
                for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(c.params)))
 
 
-def test_compiles_once_across_iterations_and_promotions(tiny_chunk):
+def test_compiles_once_across_iterations_promotions_and_demotions(tiny_chunk):
     env, chunk = tiny_chunk
     ts = init_train_state(TINY, env)
     ts, _ = chunk(ts)
@@ -142,8 +142,16 @@ def test_compiles_once_across_iterations_and_promotions(tiny_chunk):
     ts, m = chunk(ts)
     assert int(ts.curriculum.stage) == 1
     assert int(ts.env_state.info["reset_pool"].stage) == 1  # the stage reaches the env as data
-    for _ in range(2):
-        ts, m = chunk(ts)
+    ts, m = chunk(ts)
+    # Long in stage 1 with a full window of failures: the next update demotes to stage 0.
+    cur = ts.curriculum
+    big = jnp.asarray(10**6, jnp.int32)
+    ts = ts.replace(curriculum=cur.replace(window=jnp.zeros_like(cur.window), window_count=big,
+                                           episodes_in_stage=big))
+    ts, m = chunk(ts)
+    assert int(ts.curriculum.stage) == 0 and int(ts.curriculum.demotions) == 1
+    assert np.asarray(m["curriculum/demotions"]).tolist() == [1.0, 1.0]
+    assert int(ts.env_state.info["reset_pool"].stage) == 0
     assert chunk._cache_size() == size
     assert np.all(np.isfinite(np.asarray(m["loss/total"])))
 

@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="default", help=f"one of {sorted(PRESETS)}")
     p.add_argument("--out", default=None, help="run directory (default: runs/<preset>-<time>)")
     p.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a stopped run")
+    p.add_argument("--seeds", metavar="N", default=None,
+                   help="train N seeds (seed, seed+1, ...) at once in one compiled program, each in "
+                        "OUT/seed_<s>/, with a summary in OUT/sweep.json")
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     fields = p.add_argument_group("config fields (override the preset; defaults shown are the default preset's)")
     for f in dataclasses.fields(TrainConfig):
@@ -74,7 +77,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from icarus_jax.checkpoint import CheckpointError
     from icarus_jax.train.loop import RunError, TrainingDiverged, train
+    from icarus_jax.train.sweep import is_sweep, summary_table, train_sweep
     try:
+        n_seeds = None
+        if args.seeds is not None:
+            if args.resume:
+                raise ConfigError("--seeds cannot be used with --resume: the sweep's seeds are in its sweep.json")
+            if not args.seeds.isdigit() or not 1 <= int(args.seeds) <= 1024:
+                raise ConfigError(f"seeds={args.seeds!r}: must be an integer in [1, 1024]")
+            n_seeds = int(args.seeds)
         import jax
         backend = jax.default_backend()
         if args.resume:
@@ -87,7 +98,16 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{backend} ({jax.device_count()} device(s))", flush=True)
         if config is not None:
             print(f"  {config.num_envs} envs x {config.unroll_length} steps, {config.num_iterations} "
-                  f"iterations, {config.total_steps:,} env steps", flush=True)
+                  f"iterations, {config.total_steps:,} env steps"
+                  + (f" per seed, {n_seeds} seeds" if n_seeds else ""), flush=True)
+        if n_seeds is not None or (args.resume and is_sweep(run_dir)):
+            summary = train_sweep(config if config is not None else TrainConfig(), run_dir, n_seeds=n_seeds,
+                                  resume=bool(args.resume), show_progress=not args.no_progress)
+            print(summary_table(summary))
+            print(f"{summary['status']}: {len(summary['seeds'])} seeds in {summary['wall_s']:.0f} s "
+                  f"({summary['env_steps_per_s']:,.0f} env steps/s over all seeds); summary in "
+                  f"{run_dir / 'sweep.json'}")
+            return 0
         results = train(config if config is not None else TrainConfig(), run_dir, resume=bool(args.resume),
                         show_progress=not args.no_progress)
     except (ConfigError, RunError, CheckpointError) as err:

@@ -2,12 +2,16 @@
 
 `make_train_step(config, env)` returns `train_step(TrainState) -> (TrainState, metrics)`;
 `make_train_chunk` scans it over a chunk of iterations under one `jit` with the state donated,
-so the host sees the device once per chunk. Nothing in here calls back to Python.
+so the host sees the device once per chunk; with `seeds` it vmaps that chunk over a stack of
+TrainStates, one per seed (each with its own env batch), as PureJaxRL does. Nothing in here
+calls back to Python.
 """
 
 from __future__ import annotations
 
 from typing import Callable
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -18,8 +22,10 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from icarus_jax.config import ConfigError, TrainConfig
-from icarus_jax.envs.curriculum import CurriculumState, init_curriculum, success_rate, update_curriculum
+from icarus_jax.envs.curriculum import (
+    CurriculumState, init_curriculum, success_rate, update_curriculum, widen_windows, window_size)
 from icarus_jax.envs.env import RacingEnv
+from icarus_jax.envs.stages import StageTable
 from icarus_jax.envs.outcome import EpisodeOutcome
 from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size, pool_reuse
 from icarus_jax.train.gae import compute_gae
@@ -82,14 +88,31 @@ def init_train_state(config: TrainConfig, env: RacingEnv) -> TrainState:
     optimizer = make_optimizer(config)
     env_state = jax.jit(batch_env(config, env).reset)(jax.random.split(k_env, config.num_envs))
     ts = TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,
-                      curriculum=init_curriculum(env.table), key=key,
+                      curriculum=init_curriculum(curriculum_table(config, env)), key=key,
                       iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
     return unalias(ts)
 
 
+def init_sweep_state(config: TrainConfig, env: RacingEnv, seeds: list[int]) -> TrainState:
+    """TrainStates of `seeds` stacked along a leading axis; entry k is exactly
+    `init_train_state` of `config` with seed `seeds[k]`."""
+    states = [init_train_state(dataclasses.replace(config, seed=int(s)), env) for s in seeds]
+    return stack_states(states)
+
+
+def stack_states(states: list[TrainState]) -> TrainState:
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+
+
 def batch_env(config: TrainConfig, env: RacingEnv) -> AutoResetWrapper:
-    """The training batch: `env` vmapped over `config.num_envs`, auto-reset from a pool of starts."""
-    return AutoResetWrapper(env, default_pool_size(config.num_envs))
+    """The training batch: `env` vmapped over `config.num_envs`, auto-reset from a pool of starts
+    (a `config.stage_mix` fraction of them from earlier stages)."""
+    return AutoResetWrapper(env, default_pool_size(config.num_envs), stage_mix=config.stage_mix)
+
+
+def curriculum_table(config: TrainConfig, env: RacingEnv) -> StageTable:
+    """The env's stages with every promotion window widened to `config.min_promotion_window`."""
+    return widen_windows(env.table, config.min_promotion_window)
 
 
 def unalias(tree):
@@ -105,8 +128,9 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
 def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState], tuple[TrainState, dict]]:
     """One PPO iteration as a pure function of the TrainState."""
     nets, optimizer = build(config, env)
-    batch = batch_env(config, env)
-    table = env.table
+    train_env = batch_env(config, env)  # not `batch`: train_step's minibatch data is
+    table = curriculum_table(config, env)
+    rule = dict(demotion_threshold=config.demotion_threshold, demotion_patience=config.demotion_patience)
     n_samples = config.steps_per_iteration
 
     def rollout_step(carry, _):
@@ -115,7 +139,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         obs = env_state.obs
         action, u, log_prob = sample_action(nets, params, obs, k_act)
         value = nets.value_fn(params, obs)
-        nxt = batch.step(env_state, action)
+        nxt = train_env.step(env_state, action)
         tr = Transition(
             obs=obs, u=u, log_prob=log_prob, value=value, reward=nxt.reward * config.reward_scale,
             done=nxt.done, final_obs=nxt.info["final_obs"], outcome=nxt.info["outcome"],
@@ -148,17 +172,25 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         cur = ts.curriculum
         # The stage reaches the env as data: this iteration's resets start from a pool drawn
         # for the curriculum's stage, and every env runs at its scheduler progress.
-        env_state = batch.refresh(ts.env_state, cur.stage, cur.speed_progress)
+        env_state = train_env.refresh(ts.env_state, cur.stage, cur.speed_progress)
         (env_state, _, _), tr = jax.lax.scan(
             rollout_step, (env_state, ts.params, k_roll), None, length=config.unroll_length)
 
-        # Episode outcomes, in time order, drive the curriculum and the speed scheduler.
-        def curriculum_step(c, xs):
-            done, success, stage = xs
-            return update_curriculum(c, table, done > 0, success, episode_stage=stage), None
-
+        # Episode outcomes, in time order, drive the curriculum and the speed scheduler: tested
+        # once per iteration over all of its outcomes, or after every env step (the seed's rule).
         out = tr.outcome
-        cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, out.success, out.episode_stage))
+        if config.promotion_check == "step":
+            def curriculum_step(c, xs):
+                done, success, stage = xs
+                return update_curriculum(c, table, done > 0, success, episode_stage=stage, **rule), None
+
+            cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, out.success, out.episode_stage))
+        else:
+            def in_time_order(x):
+                return x.reshape(-1)  # (T, B) -> T * B, step by step as the episodes ended
+
+            cur = update_curriculum(cur, table, in_time_order(tr.done) > 0, in_time_order(out.success),
+                                    episode_stage=in_time_order(out.episode_stage), **rule)
 
         next_values = nets.value_fn(ts.params, tr.final_obs)
         advantages, targets = compute_gae(tr.reward, tr.value, next_values, tr.done,
@@ -171,6 +203,10 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
             sgd_epoch, (ts.params, ts.opt_state, k_sgd, batch), None, length=config.update_epochs)
 
         done = tr.done > 0
+        # Episodes of an earlier stage than the iteration's (mixed in, or started before a
+        # demotion went the other way: rare) against those of the stage being learned.
+        mixed = done & (out.episode_stage < ts.curriculum.stage)
+        current = done & (out.episode_stage == ts.curriculum.stage)
         resets, reused = pool_reuse(env_state)
         metrics = {k: jnp.mean(v) for k, v in parts.items()}
         metrics.update({
@@ -190,6 +226,16 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
             "curriculum/success_rate": success_rate(cur, table),
             "curriculum/speed_progress": cur.speed_progress,
             "curriculum/promotions": cur.promotions.astype(jnp.float32),
+            "curriculum/demotions": cur.demotions.astype(jnp.float32),
+            "curriculum/window": window_size(cur, table).astype(jnp.float32),
+            "episode/stage_success": _masked_mean(out.success.astype(jnp.float32), current),
+            "episode/mixed_fraction": jnp.sum(mixed) / jnp.maximum(jnp.sum(done), 1),
+            "episode/mixed_success": _masked_mean(out.success.astype(jnp.float32), mixed),
+            # Scales that change at a promotion (before the advantage normalization).
+            "advantage/raw_std": jnp.std(advantages),
+            "advantage/raw_abs_mean": jnp.mean(jnp.abs(advantages)),
+            "value/target_mean": jnp.mean(targets),
+            "value/explained_variance": 1.0 - jnp.var(targets - tr.value) / jnp.maximum(jnp.var(targets), 1e-8),
             "policy/std": jnp.mean(jnp.exp(bounded_log_std(params))),
             "value/mean": jnp.mean(tr.value),
         })
@@ -239,11 +285,14 @@ def shard_train_state(ts: TrainState, mesh: Mesh | None) -> TrainState:
 
 
 def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None = None,
-                     mesh: Mesh | None = None, template: TrainState | None = None):
+                     mesh: Mesh | None = None, template: TrainState | None = None,
+                     sweep: bool = False):
     """jit of a lax.scan of the train step over a chunk of iterations; the state is donated.
 
     Returns per-iteration metrics stacked along a leading axis of length `iterations`. With a
     mesh (and a `template` state to read the tree from), the env batch stays sharded across calls.
+    With `sweep`, the chunk is vmapped over a leading seed axis of the state (`init_sweep_state`)
+    and the metrics gain that axis in front: one compiled program trains every seed.
     """
     train_step = make_train_step(config, env)
     n = iterations or config.iterations_per_chunk
@@ -251,6 +300,10 @@ def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None
     def chunk(ts: TrainState) -> tuple[TrainState, dict]:
         return jax.lax.scan(lambda c, _: train_step(c), ts, None, length=n)
 
+    if sweep:
+        if mesh is not None:
+            raise ConfigError(f"devices={config.devices!r}: a seed sweep runs on one device")
+        return jax.jit(jax.vmap(chunk), donate_argnums=0)
     if mesh is None:
         return jax.jit(chunk, donate_argnums=0)
     if template is None:
