@@ -204,44 +204,37 @@ def run_icarus(config: TrainConfig, env, chunks: int, per_chunk: int, args) -> d
 
 # -- Brax PPO ------------------------------------------------------------------------------------
 def brax_env(env, episode_log: bool, num_envs: int, refresh_every: int):
-    """Our env as Brax sees it (`wrap_env=False`): the batched `AutoResetWrapper`, the one icarus
+    """Our env as Brax sees it (`wrap_env=False`): the batched `AutoResetWrapper` that icarus
     trains, so finished episodes restart from a pool of fresh starts (Brax's own AutoResetWrapper
-    would replay one cached first state). Brax's trainer knows nothing of the pool, so the step
-    redraws it every `refresh_every` env steps (one Brax iteration: batch_size x minibatches
-    = num_envs trajectories of one unroll), at the pool's stage and scheduler progress 0. Brax's
-    rollout reads `info["truncation"]`, `info["episode_done"]` and `info["episode_metrics"]`,
-    which the env provides; with `episode_log`, each episode's success and gates passed join
-    `episode_metrics`, which Brax's training logger averages over the last 100 finished episodes.
-    """
+    would replay one cached first state). Brax's trainer knows nothing of the pool, so
+    `PeriodicRefresh` redraws it every `refresh_every` env steps (one Brax iteration: batch_size x
+    minibatches = num_envs trajectories of one unroll) at the pool's stage and scheduler
+    progress 0. Brax's rollout reads `info["truncation"]`, `info["episode_done"]` and
+    `info["episode_metrics"]`, which the env provides; with `episode_log`, each episode's success
+    and gates passed join `episode_metrics`, which Brax's training logger averages over the last
+    100 finished episodes."""
     from brax.envs.base import Wrapper
 
-    from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size
+    from icarus_jax.envs.wrappers import AutoResetWrapper, PeriodicRefresh, default_pool_size
 
-    class BraxBatch(Wrapper):
+    class EpisodeLog(Wrapper):
         def reset(self, rng):
-            state = self.env.reset(rng)
-            return self._add(state.replace(info={**state.info, "refresh_clock": jnp.zeros((), jnp.int32)}))
+            return self._add(self.env.reset(rng))
 
         def step(self, state, action):
-            clock = state.info["refresh_clock"]
-            # A real branch: Brax runs its rollout under pmap, not vmap, so only one side runs.
-            state = jax.lax.cond(
-                (clock > 0) & (clock % refresh_every == 0),
-                lambda s: self.env.refresh(s, s.info[POOL_KEY].stage, 0.0), lambda s: s, state)
-            state = self.env.step(state, action)
-            return self._add(state.replace(info={**state.info, "refresh_clock": clock + 1}))
+            return self._add(self.env.step(state, action))
 
         @staticmethod
         def _add(state):
             info = dict(state.info)
             metrics = dict(info["episode_metrics"])
-            if episode_log:
-                metrics["success"] = info["outcome"].success.astype(jnp.float32)
-                metrics["gates_passed"] = info["outcome"].gates_passed.astype(jnp.float32)
+            metrics["success"] = info["outcome"].success.astype(jnp.float32)
+            metrics["gates_passed"] = info["outcome"].gates_passed.astype(jnp.float32)
             info["episode_metrics"] = metrics
             return state.replace(info=info)
 
-    return BraxBatch(AutoResetWrapper(env, default_pool_size(num_envs)))
+    batched = PeriodicRefresh(AutoResetWrapper(env, default_pool_size(num_envs)), refresh_every)
+    return EpisodeLog(batched) if episode_log else batched
 
 
 def brax_network_factory(config: TrainConfig):

@@ -7,6 +7,8 @@
   every step. Within one iteration the k-th env to finish takes pool entry (offset + k) mod P:
   starts are distinct until P resets have happened since the refresh, and `pool_reuse` counts
   the resets beyond that.
+- `PeriodicRefresh`: the pool redrawn by the step itself, for trainers that do not call
+  `refresh` (Brax's own PPO).
 - `FreezeOnDone` (evaluation): a finished episode holds its terminal state, so the last state of
   a fixed-length rollout is every episode's end.
 """
@@ -108,6 +110,33 @@ def pool_reuse(state: State) -> tuple[jax.Array, jax.Array]:
     """(resets since the last refresh, how many of them reused a start already given out)."""
     pool: ResetPool = state.info[POOL_KEY]
     return pool.used, jnp.maximum(pool.used - pool.size, 0)
+
+
+class PeriodicRefresh(Wrapper):
+    """For trainers that never call `refresh` (Brax's `ppo.train`): the wrapped
+    `AutoResetWrapper` redraws its pool itself every `every` steps (e.g. one iteration's unroll),
+    at the pool's stage and a fixed scheduler progress. The branch is a real `lax.cond` where
+    the step runs at batch level (Brax's rollout runs under pmap, not vmap)."""
+
+    def __init__(self, env: AutoResetWrapper, every: int, speed_progress: float = 0.0):
+        super().__init__(env)
+        if every < 1:
+            raise ValueError(f"every={every}: must be >= 1")
+        self.every, self.speed_progress = int(every), float(speed_progress)
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng, speed_progress=self.speed_progress)
+        return state.replace(info={**state.info, "refresh_clock": jnp.zeros((), jnp.int32)})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        info = dict(state.info)
+        clock = info.pop("refresh_clock")  # unbatched: kept away from the vmapped env
+        state = jax.lax.cond(
+            (clock > 0) & (clock % self.every == 0),
+            lambda s: self.env.refresh(s, s.info[POOL_KEY].stage, self.speed_progress), lambda s: s,
+            state.replace(info=info))
+        state = self.env.step(state, action)
+        return state.replace(info={**state.info, "refresh_clock": clock + 1})
 
 
 class FreezeOnDone(Wrapper):

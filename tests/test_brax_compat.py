@@ -1,8 +1,9 @@
 """Brax's own PPO trains the racing env unchanged: our side-by-side peer (issue 2).
 
-The env is wrapped in brax's `VmapWrapper` only: it ends and resets its own episodes (a fresh
-course for `info["stage"]`), where brax's `EpisodeWrapper`/`AutoResetWrapper` would cut episodes
-at a fixed length and replay one cached first state.
+Brax gets the batched env icarus trains (`wrap_env=False`): our `AutoResetWrapper` restarts
+finished episodes from a pool of fresh starts, redrawn every unroll by `PeriodicRefresh`, where
+brax's `EpisodeWrapper`/`AutoResetWrapper` would cut episodes at a fixed length and replay one
+cached first state.
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ def _device_put_replicated(tree, devices):
 
 @pytest.mark.timeout(300)
 def test_brax_ppo_trains_the_env_for_a_few_iterations(env, monkeypatch):
-    from brax.envs.wrappers.training import VmapWrapper
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
+
+    from icarus_jax.envs.wrappers import AutoResetWrapper, PeriodicRefresh
 
     if not hasattr(jax, "device_put_replicated"):
         monkeypatch.setattr(jax, "device_put_replicated", _device_put_replicated, raising=False)
@@ -38,8 +40,8 @@ def test_brax_ppo_trains_the_env_for_a_few_iterations(env, monkeypatch):
         ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(16,), value_hidden_layer_sizes=(16,))
     num_timesteps = 256
     make_policy, params, _ = ppo.train(
-        env, num_timesteps=num_timesteps,
-        wrap_env=True, wrap_env_fn=lambda e, **_: VmapWrapper(e),  # nothing but the batch axis
+        PeriodicRefresh(AutoResetWrapper(env, pool_size=4), every=8), num_timesteps=num_timesteps,
+        wrap_env=False,
         num_envs=8, episode_length=env.max_episode_steps, unroll_length=8, batch_size=8,
         num_minibatches=2, num_updates_per_batch=1, learning_rate=1e-3,
         num_evals=1, run_evals=False, num_eval_envs=8, network_factory=network_factory, seed=0,

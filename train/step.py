@@ -105,7 +105,7 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
 def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState], tuple[TrainState, dict]]:
     """One PPO iteration as a pure function of the TrainState."""
     nets, optimizer = build(config, env)
-    batch = batch_env(config, env)
+    train_env = batch_env(config, env)
     table = env.table
     n_samples = config.steps_per_iteration
 
@@ -115,7 +115,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         obs = env_state.obs
         action, u, log_prob = sample_action(nets, params, obs, k_act)
         value = nets.value_fn(params, obs)
-        nxt = batch.step(env_state, action)
+        nxt = train_env.step(env_state, action)
         tr = Transition(
             obs=obs, u=u, log_prob=log_prob, value=value, reward=nxt.reward * config.reward_scale,
             done=nxt.done, final_obs=nxt.info["final_obs"], outcome=nxt.info["outcome"],
@@ -148,7 +148,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         cur = ts.curriculum
         # The stage reaches the env as data: this iteration's resets start from a pool drawn
         # for the curriculum's stage, and every env runs at its scheduler progress.
-        env_state = batch.refresh(ts.env_state, cur.stage, cur.speed_progress)
+        env_state = train_env.refresh(ts.env_state, cur.stage, cur.speed_progress)
         (env_state, _, _), tr = jax.lax.scan(
             rollout_step, (env_state, ts.params, k_roll), None, length=config.unroll_length)
 
