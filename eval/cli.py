@@ -103,10 +103,13 @@ def _load_policy(path: str) -> tuple[Any, Any, Mapping[str, Any]]:
     loader = getattr(_checkpoint_module(), "load_policy", None)
     if loader is None:
         raise CliError("cannot load checkpoints: icarus_jax.checkpoint has no load_policy")
+    checkpoint_error = getattr(_checkpoint_module(), "CheckpointError", ())
     try:
         policy_fn, params, meta = loader(path)
+    except checkpoint_error as err:  # its one line names the file and what is wrong with it
+        raise CliError(str(err)) from None
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise CliError(f"{path}: cannot load a policy ({type(err).__name__}: {err})") from err
+        raise CliError(f"{path}: cannot load a policy ({type(err).__name__}: {err})") from None
     return policy_fn, params, meta if isinstance(meta, Mapping) else {}
 
 

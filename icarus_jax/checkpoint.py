@@ -1,16 +1,17 @@
 """Checkpoint I/O: the complete TrainState through orbax, and small policy files for shipping.
 
 A run directory holds `config.json` (the resolved config), `checkpoints/<iteration>/` (orbax,
-atomic: written under a temporary name and renamed when complete, so a kill mid-save leaves the
-previous one loadable), `best/` and `policy/` (parameters as msgpack plus a JSON with the config
-that made them). `load_policy` takes any of these and returns something `evaluate` can fly.
+atomic: written under a temporary name and renamed when complete, then sealed by a checksum file
+written last; restore verifies it and falls back to the newest intact checkpoint), `best/` and
+`policy/` (parameters as msgpack plus a JSON with the config that made them and the parameters'
+checksum). `load_policy` takes any of these and returns something `evaluate` can fly.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import shutil
 from pathlib import Path
 from typing import Any, Callable
 
@@ -18,7 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from icarus_jax.config import ConfigError, TrainConfig
+from icarus_jax.config import TrainConfig
+from icarus_jax.runfiles import (
+    DiskError, RunFileError, atomic_write, disk_error, file_digest, read_json, verify_checksums, write_checksums)
 
 CHECKPOINT_FORMAT = 1
 POLICY_PARAMS = "policy.msgpack"
@@ -49,79 +52,222 @@ def to_saveable(tree) -> tuple[dict[str, Any], dict[str, Any]]:
 
 def from_saveable(items: dict[str, Any], manifest: dict[str, Any], template):
     """Rebuild a pytree shaped like `template` from `to_saveable`'s output, checking the match."""
-    paths, leaves = _leaves_with_paths(template)
-    saved = manifest.get("leaves", [])
-    if len(saved) != len(leaves):
-        raise CheckpointError(f"checkpoint holds {len(saved)} arrays, this config expects {len(leaves)}")
-    out = []
-    for i, (path, leaf, meta) in enumerate(zip(paths, leaves, saved)):
-        arr = jnp.asarray(leaf)
-        if tuple(meta["shape"]) != arr.shape:
-            raise CheckpointError(f"{path}: checkpoint shape {tuple(meta['shape'])} != expected {arr.shape}"
-                                  " (was it made with another num_envs, network or observation size?)")
-        out.append(items[f"leaf_{i:05d}"] if arr.size else arr)
+    check_manifest(manifest, template)
+    _, leaves = _leaves_with_paths(template)
+    # Through the host: restored arrays would be committed to a device, unlike the ones training
+    # makes, and the first chunk after a resume would then be lowered twice.
+    out = [jnp.asarray(np.asarray(items[f"leaf_{i:05d}"])) if np.size(leaf) else jnp.asarray(leaf)
+           for i, leaf in enumerate(leaves)]
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), out)
 
 
+class NoCheckpoint(CheckpointError):
+    """The run has no checkpoint folder at all (killed before its first save)."""
+
+
+class CheckpointIncompatible(CheckpointError):
+    """The checkpoint is intact but was made by a config with other shapes."""
+
+
+def check_manifest(manifest: dict[str, Any], template) -> None:
+    """Raise CheckpointIncompatible unless the manifest's arrays have the template's shapes."""
+    paths, leaves = _leaves_with_paths(template)
+    saved = manifest.get("leaves", []) if isinstance(manifest, dict) else []
+    if len(saved) != len(leaves):
+        raise CheckpointIncompatible(f"checkpoint holds {len(saved)} arrays, this config expects {len(leaves)}")
+    for path, leaf, meta in zip(paths, leaves, saved):
+        if tuple(meta["shape"]) != np.shape(leaf):
+            raise CheckpointIncompatible(
+                f"{path}: checkpoint shape {tuple(meta['shape'])} != expected {np.shape(leaf)}"
+                " (was it made with another num_envs, network or observation size?)")
+
+
+_ORBAX_TMP = ".orbax-checkpoint-tmp"
+_DELETING = ".deleting-"
+CORRUPT_DIR = "corrupt_checkpoints"
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0][:200]}" if text else type(err).__name__
+
+
 class TrainCheckpointer:
-    """Keeps the `keep` most recent complete TrainState checkpoints of one run."""
+    """The `keep` most recent intact TrainState checkpoints of one run, in checkpoints/<iteration>/.
 
-    def __init__(self, run_dir: str | os.PathLike, keep: int = 3):
-        import orbax.checkpoint as ocp
-        self._ocp = ocp
-        self.directory = Path(run_dir).absolute() / "checkpoints"
-        self.manager = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True),
-            item_names=("state", "manifest"))
+    orbax writes a checkpoint under a temporary name and renames it when complete; then the
+    checksums of all its files are written last (runfiles.CHECKSUMS). A checkpoint without them,
+    or whose files do not match them, is not intact: restore reports it and takes an older one.
+    Old checkpoints are deleted only once a newer one is intact.
+    """
 
-    def save(self, iteration: int, state) -> None:
-        items, manifest = to_saveable(state)
-        self.manager.save(int(iteration), args=self._ocp.args.Composite(
-            state=self._ocp.args.StandardSave(items), manifest=self._ocp.args.JsonSave(manifest)))
-        self.manager.wait_until_finished()
+    def __init__(self, run_dir: str | os.PathLike, keep: int = 3, log: Callable[[str], None] = print):
+        self.run_dir = Path(run_dir).absolute()
+        self.directory = self.run_dir / "checkpoints"
+        self.keep = keep
+        self._log = log
+        self._orbax = None
+        self._intact: dict[int, str | None] = {}  # step -> problem (None: intact), verified once
+        self._prepared = False
+
+    def _checkpointer(self):
+        if self._orbax is None:
+            import orbax.checkpoint as ocp
+            self._ocp = ocp
+            self._orbax = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+        return self._orbax
+
+    def steps(self) -> list[int]:
+        """Iterations that have a checkpoint folder (intact or not), oldest first."""
+        if not self.directory.is_dir():
+            return []
+        return sorted(int(p.name) for p in self.directory.iterdir() if p.name.isdigit() and p.is_dir())
+
+    def problem(self, step: int) -> str | None:
+        """What is wrong with checkpoint `step` (None: intact)."""
+        if step not in self._intact:
+            self._intact[step] = verify_checksums(self.directory / str(step))
+        return self._intact[step]
 
     def latest(self) -> int | None:
-        self.manager.reload()
-        return self.manager.latest_step()
+        """The newest intact checkpoint."""
+        return next((s for s in reversed(self.steps()) if self.problem(s) is None), None)
 
-    def restore(self, template, iteration: int | None = None):
-        """The newest complete checkpoint (or `iteration`), shaped like `template`."""
-        step = self.latest() if iteration is None else iteration
-        if step is None:
-            raise CheckpointError(f"no complete checkpoint in {self.directory}")
-        manifest = self.manager.restore(step, args=self._ocp.args.Composite(
-            manifest=self._ocp.args.JsonRestore()))["manifest"]
-        items, _ = to_saveable(template)
-        abstract = jax.tree_util.tree_map(self._ocp.utils.to_shape_dtype_struct, items)
+    def kept(self) -> str:
+        """What a failed save leaves behind, in words."""
         try:
-            restored = self.manager.restore(step, args=self._ocp.args.Composite(
-                state=self._ocp.args.StandardRestore(abstract)))["state"]
-        except (ValueError, KeyError, FileNotFoundError) as err:
-            raise CheckpointError(f"checkpoint {self.directory / str(step)} is unreadable: {err}") from err
-        return from_saveable(restored, manifest, template), step
+            step = self.latest()
+        except OSError:
+            step = None
+        return (f"the last good checkpoint (iteration {step}) is kept in {self.directory}" if step is not None
+                else "no earlier checkpoint exists")
+
+    def _prepare(self) -> None:
+        """Before the first save: remove what killed saves and deletions left behind."""
+        if self._prepared:
+            return
+        self.directory.mkdir(parents=True, exist_ok=True)
+        for p in self.directory.iterdir():
+            if _ORBAX_TMP in p.name or p.name.startswith(_DELETING):
+                shutil.rmtree(p, ignore_errors=True)
+        self._prepared = True
+
+    def _remove(self, step: int) -> None:
+        target = self.directory / str(step)
+        trash = self.directory / f"{_DELETING}{step}"
+        os.replace(target, trash)  # never a half-deleted folder under a step's name
+        shutil.rmtree(trash, ignore_errors=True)
+        self._intact.pop(step, None)
+
+    def set_aside(self, step: int) -> Path:
+        """Move checkpoint `step` out of checkpoints/ (kept for inspection, never restored)."""
+        dest = self.run_dir / CORRUPT_DIR / str(step)
+        n = 1
+        while dest.exists():
+            dest, n = self.run_dir / CORRUPT_DIR / f"{step}.{n}", n + 1
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(self.directory / str(step), dest)
+        self._intact.pop(step, None)
+        return dest
+
+    def save(self, iteration: int, state) -> None:
+        """Save `state` as checkpoint `iteration`. A disk failure (full, read-only, no permission)
+        removes the partial checkpoint, keeps the older ones, and raises DiskError."""
+        step = int(iteration)
+        step_dir = self.directory / str(step)
+        try:
+            self._prepare()
+            if step_dir.exists():  # a leftover that was never intact (resume set it aside otherwise)
+                self.set_aside(step)
+            ckptr, ocp = self._checkpointer(), self._ocp
+            items, manifest = to_saveable(state)
+            ckptr.save(step_dir, args=ocp.args.Composite(
+                state=ocp.args.StandardSave(items), manifest=ocp.args.JsonSave(manifest)))
+            write_checksums(step_dir)
+        except Exception as err:
+            why = disk_error(err)
+            if why is None:
+                raise
+            shutil.rmtree(step_dir, ignore_errors=True)
+            for p in self.directory.glob(f"{step}{_ORBAX_TMP}*"):
+                shutil.rmtree(p, ignore_errors=True)
+            self._intact.pop(step, None)
+            raise DiskError(f"saving checkpoint {step} failed: {why}; {self.kept()}") from None
+        self._intact[step] = None
+        self._prune()
+
+    def _prune(self) -> None:
+        """Keep the `keep` newest intact checkpoints; delete older ones and broken ones below them."""
+        kept = 0
+        for step in reversed(self.steps()):
+            if kept < self.keep and self.problem(step) is None:
+                kept += 1
+                continue
+            try:
+                self._remove(step)
+            except OSError as err:  # a deletion that fails costs disk space, not correctness
+                self._log(f"could not delete old checkpoint {step}: {err}")
+
+    def restore(self, template, iteration: int | None = None, *, set_aside_broken: bool = False):
+        """(state, iteration) of the newest intact checkpoint (or `iteration`), shaped like
+        `template`. Each newer broken checkpoint is reported in one line (and, with
+        `set_aside_broken`, moved to corrupt_checkpoints/ so that its iteration can be saved
+        again). CheckpointError when there is none or none is intact."""
+        steps = self.steps() if iteration is None else [int(iteration)]
+        if not steps:
+            raise NoCheckpoint(f"no checkpoint in {self.directory}")
+        broken: list[tuple[int, str]] = []
+        for step in reversed(steps):
+            reason = self.problem(step)
+            if reason is None:
+                try:
+                    state = self._restore_step(step, template)
+                except CheckpointIncompatible:
+                    raise
+                except Exception as err:  # intact files orbax still cannot read
+                    reason = self._intact[step] = f"unreadable ({_first_line(err)})"
+                else:
+                    break
+            broken.append((step, reason))
+        else:
+            newest, why = broken[0]
+            older = f"; the {len(broken) - 1} older one(s) are not intact either" if len(broken) > 1 else ""
+            raise CheckpointError(f"{self.run_dir}: no intact checkpoint to resume from "
+                                  f"(newest, {newest}: {why}{older})")
+        for bad, why in broken:
+            where = ""
+            if set_aside_broken:
+                where = f"; moved to {self.set_aside(bad)}"
+            self._log(f"checkpoint {bad} of {self.run_dir} is not intact ({why}){where}; "
+                      f"using checkpoint {step}")
+        return state, step
+
+    def _restore_step(self, step: int, template):
+        ckptr = self._checkpointer()
+        ocp = self._ocp
+        step_dir = self.directory / str(step)
+        manifest = ckptr.restore(step_dir, args=ocp.args.Composite(manifest=ocp.args.JsonRestore()))["manifest"]
+        check_manifest(manifest, template)
+        items, _ = to_saveable(template)
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, items)
+        restored = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
+        return from_saveable(restored, manifest, template)
 
     def close(self) -> None:
-        self.manager.close()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600; a policy is meant to be shared
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+        if self._orbax is not None:
+            self._orbax.close()
 
 
 def save_policy(directory: str | os.PathLike, params, config: TrainConfig, meta: dict | None = None) -> Path:
-    """Write a small, self-contained policy: parameters (msgpack) and the config that made them."""
+    """Write a small, self-contained policy: parameters (msgpack), then the JSON with the config
+    that made them and the parameters' checksum (written last: it vouches for the parameters)."""
     from flax import serialization
     directory = Path(directory)
-    _atomic_write(directory / POLICY_PARAMS, serialization.to_bytes(jax.device_get(params)))
-    doc = {"format": CHECKPOINT_FORMAT, "config": config.to_json(), **(meta or {})}
-    _atomic_write(directory / POLICY_META, json.dumps(doc, indent=2, default=float).encode())
+    blob = serialization.to_bytes(jax.device_get(params))
+    atomic_write(directory / POLICY_PARAMS, blob)
+    doc = {"format": CHECKPOINT_FORMAT, "config": config.to_json(),
+           "params_sha256": file_digest(directory / POLICY_PARAMS)[1], **(meta or {})}
+    atomic_write(directory / POLICY_META, json.dumps(doc, indent=2, default=float).encode())
     return directory
 
 
@@ -151,20 +297,28 @@ def load_policy(path: str | os.PathLike) -> tuple[Callable, Any, dict]:
     if not path.exists():
         raise CheckpointError(f"{path}: no such file or directory")
     directory = _policy_dir(path)
+    meta_path, params_path = directory / POLICY_META, directory / POLICY_PARAMS
     try:
-        meta = json.loads((directory / POLICY_META).read_text())
-        config = TrainConfig.from_json(meta["config"])
-    except (json.JSONDecodeError, KeyError, TypeError, ConfigError) as err:
-        raise CheckpointError(f"{directory / POLICY_META}: not an icarus_jax policy ({err})") from err
+        meta = read_json(meta_path)
+        config = TrainConfig.from_json(meta["config"]).validate()
+    except RunFileError as err:
+        raise CheckpointError(str(err)) from None
+    except (KeyError, TypeError, ValueError) as err:  # ConfigError is a ValueError
+        raise CheckpointError(f"{meta_path}: not an icarus_jax policy ({type(err).__name__}: {err})") from None
+    if not params_path.is_file():
+        raise CheckpointError(f"{params_path}: missing")
+    expected = meta.get("params_sha256")  # absent in policies written before checksums
+    if expected is not None and file_digest(params_path)[1] != expected:
+        raise CheckpointError(f"{params_path}: does not match the checksum in {POLICY_META} "
+                              "(truncated, corrupted, or its save was interrupted)")
     nets, template = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
-    blob = (directory / POLICY_PARAMS).read_bytes() if (directory / POLICY_PARAMS).is_file() else b""
     try:
-        params = serialization.from_bytes(template, blob)
+        params = serialization.from_bytes(template, params_path.read_bytes())
     except Exception as err:  # msgpack raises several types for truncated data
-        raise CheckpointError(f"{directory / POLICY_PARAMS}: truncated or foreign parameters ({err})") from err
+        raise CheckpointError(f"{params_path}: truncated or foreign parameters ({_first_line(err)})") from None
     for a, b in zip(jax.tree_util.tree_leaves(template), jax.tree_util.tree_leaves(params)):
         if np.shape(a) != np.shape(b):
-            raise CheckpointError(f"{directory}: parameter shapes do not match its config.json")
+            raise CheckpointError(f"{params_path}: parameter shapes do not match the config in {POLICY_META}")
     meta["directory"] = str(directory)
     return make_policy_fn(nets), params, meta
 

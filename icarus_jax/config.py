@@ -122,6 +122,28 @@ class TrainConfig:
         return cls(**data)
 
 
+# On --resume a flag may change these fields: none changes a shape or a structure in the
+# TrainState, so the run continues from its checkpoint (a longer run, another learning rate or
+# schedule end, other cadences). train.loop.apply_resume_overrides applies them.
+RESUME_OVERRIDABLE = frozenset({
+    "total_steps", "max_episode_steps", "update_epochs", "learning_rate", "gamma", "gae_lambda",
+    "clip_eps", "ent_coef", "vf_coef", "max_grad_norm", "reward_scale", "normalize_advantage",
+    "checkpoint_every_chunks", "keep_checkpoints", "eval_every_chunks", "eval_episodes", "devices"})
+# Fixed for the life of a run, each with the reason a resume refuses to change it.
+RESUME_FIXED = {
+    "seed": "it only draws the initial state, which the checkpoint already holds",
+    "num_envs": "it sets the env batch's shape in the training state",
+    "action_mode": "it changes what the policy's outputs mean",
+    "stages": "the curriculum state belongs to its stage set",
+    "unroll_length": "it sets the rollout's shape and the env steps per iteration",
+    "num_minibatches": "it sets the minibatch shapes and the learning-rate schedule's step count",
+    "lr_schedule": "it changes the optimizer state's structure",
+    "hidden": "it sets the network's parameter shapes",
+    "init_log_std": "it only sets the initial policy, which the checkpoint already holds",
+    "iterations_per_chunk": "it sets the compiled chunk, whose boundaries checkpoints fall on",
+}
+
+
 def config_hash(config: TrainConfig) -> str:
     """Short stable hash of the resolved config (names the run's settings in results)."""
     blob = json.dumps(config.to_json(), sort_keys=True).encode()

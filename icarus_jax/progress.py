@@ -102,15 +102,52 @@ class MetricsLog:
             self._tb.close()
 
 
-def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
-    """All records of a run's metrics.jsonl (a truncated last line, from a kill, is skipped)."""
-    out = []
-    path = Path(run_dir) / "metrics.jsonl"
-    if not path.exists():
-        return out
-    for line in path.read_text().splitlines():
+class MetricsError(ValueError):
+    """metrics.jsonl has a garbled line before its last one (not the torn tail a kill leaves)."""
+
+
+def _parse_metrics(path: Path) -> tuple[list[dict[str, Any]], bool]:
+    """(records, torn): a last line that does not parse or lacks its newline is a kill's torn
+    write and is left out; a bad line anywhere else raises MetricsError naming it."""
+    try:
+        text = path.read_text(errors="replace")
+    except FileNotFoundError:
+        return [], False
+    lines = text.split("\n")
+    complete, tail = lines[:-1], lines[-1]  # text ending in "\n" leaves an empty tail
+    records = []
+    for n, line in enumerate(complete, start=1):
         try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
+            record = json.loads(line)
+            if not isinstance(record, dict):
+                raise ValueError("not an object")
+        except ValueError as err:
+            if n == len(complete) and not tail:
+                return records, True
+            raise MetricsError(f"{path} line {n}: not a JSON record ({err}); move the file aside "
+                               "to go on without the run's metrics history") from None
+        records.append(record)
+    return records, bool(tail)
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    """All records of a run's metrics.jsonl. A torn last line (a kill mid-write, or a line being
+    written now) is skipped; a garbled line before it raises MetricsError naming it."""
+    return _parse_metrics(Path(run_dir) / "metrics.jsonl")[0]
+
+
+def rewind_metrics(run_dir: str | Path, iteration: int) -> tuple[list[dict[str, Any]], str | None]:
+    """Before a resume from `iteration`: drop a torn last line and the records after `iteration`
+    (the resumed run writes them again), so the log reads as one uninterrupted run. Returns the
+    records kept and a line saying what was dropped (None when nothing was)."""
+    from icarus_jax.runfiles import atomic_write
+    path = Path(run_dir) / "metrics.jsonl"
+    records, torn = _parse_metrics(path)
+    kept = [r for r in records if r.get("iteration", 0) <= iteration]
+    if not torn and len(kept) == len(records):
+        return kept, None
+    atomic_write(path, "".join(json.dumps(r, default=float) + "\n" for r in kept).encode())
+    dropped = ["a torn last line"] if torn else []
+    if len(kept) < len(records):
+        dropped.append(f"{len(records) - len(kept)} record(s) after iteration {iteration} (they are recomputed)")
+    return kept, f"{path}: dropped {' and '.join(dropped)}"

@@ -13,6 +13,7 @@ from icarus_jax.config import PRESETS, ConfigError, TrainConfig, resolve_for_bac
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last good checkpoint is kept
 
 
 class _Parser(argparse.ArgumentParser):
@@ -45,9 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m icarus_jax.train",
                 description="Train the racing policy through the 3 -> 5 -> 10 gate curriculum.",
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--preset", default="default", help=f"one of {sorted(PRESETS)}")
+    p.add_argument("--preset", default=None, help=f"one of {sorted(PRESETS)} (default: default)")
     p.add_argument("--out", default=None, help="run directory (default: runs/<preset>-<time>)")
-    p.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a stopped run")
+    p.add_argument("--resume", metavar="RUN_DIR", default=None,
+                   help="continue a stopped run with its config.json; field flags that keep the "
+                        "training state's shapes (e.g. --total-steps) override it and are recorded")
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     fields = p.add_argument_group("config fields (override the preset; defaults shown are the default preset's)")
     for f in dataclasses.fields(TrainConfig):
@@ -57,24 +60,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
-    if args.preset not in PRESETS:
-        raise ConfigError(f"preset={args.preset!r}: must be one of {sorted(PRESETS)}")
+def field_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """{field: value} of the config-field flags given on the command line."""
     overrides = {}
     for f in dataclasses.fields(TrainConfig):
         text = getattr(args, f"field_{f.name}")
         if text is not None:
             overrides[f.name] = _parse_value(f, text)
-    config = dataclasses.replace(PRESETS[args.preset], **overrides)
-    config = resolve_for_backend(config, args.preset, backend, set(overrides))
+    return overrides
+
+
+def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
+    preset = args.preset or "default"
+    if preset not in PRESETS:
+        raise ConfigError(f"preset={preset!r}: must be one of {sorted(PRESETS)}")
+    overrides = field_flags(args)
+    config = dataclasses.replace(PRESETS[preset], **overrides)
+    config = resolve_for_backend(config, preset, backend, set(overrides))
     return config.validate()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from icarus_jax.checkpoint import CheckpointError
+    from icarus_jax.progress import MetricsError
+    from icarus_jax.runfiles import DiskError, RunFileError
+    from icarus_jax.runlock import RunInUse
     from icarus_jax.train.loop import RunError, TrainingDiverged, train
+    overrides: dict[str, Any] = {}
     try:
+        if args.resume:
+            # The run's config.json is the config; no flag is dropped without a word.
+            for flag, given in (("--preset", args.preset), ("--out", args.out)):
+                if given is not None:
+                    raise ConfigError(f"{flag} cannot be used with --resume: the run's config.json and "
+                                      "folder are used (field flags such as --total-steps override it)")
+            overrides = field_flags(args)
         import jax
         backend = jax.default_backend()
         if args.resume:
@@ -82,20 +103,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             config = None
         else:
             config = config_from_args(args, backend)
-            run_dir = Path(args.out or f"runs/{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+            run_dir = Path(args.out or f"runs/{args.preset or 'default'}-{time.strftime('%Y%m%d-%H%M%S')}")
         print(f"icarus_jax: {'resuming ' + str(run_dir) if args.resume else 'run ' + str(run_dir)} on "
               f"{backend} ({jax.device_count()} device(s))", flush=True)
         if config is not None:
             print(f"  {config.num_envs} envs x {config.unroll_length} steps, {config.num_iterations} "
                   f"iterations, {config.total_steps:,} env steps", flush=True)
         results = train(config if config is not None else TrainConfig(), run_dir, resume=bool(args.resume),
-                        show_progress=not args.no_progress)
-    except (ConfigError, RunError, CheckpointError) as err:
+                        overrides=overrides, show_progress=not args.no_progress)
+    except (ConfigError, RunError, CheckpointError, RunFileError, MetricsError, RunInUse) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except TrainingDiverged as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_DIVERGED
+    except DiskError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_DISK
     status = results["status"]
     print(f"{status}: {results['env_steps']:,.0f} env steps in {results['wall_s']:.0f} s "
           f"({results['env_steps_per_s']:,.0f} steps/s), stage {results['curriculum_stage']}; "

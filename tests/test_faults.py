@@ -1,0 +1,405 @@
+"""Faults a run must survive: SIGKILL at random moments (several inside saves), corrupted run
+files, a run held by another process, a disk that refuses writes. Each ends in an exact resume, or
+in one line naming what is wrong and a documented exit code; never a traceback.
+
+One tiny run (8 envs x 4 steps, 8-8 network, 1 iteration per chunk, a checkpoint per chunk) is
+trained once uninterrupted (`reference`); the killed run must end equal to it, and the other
+cases corrupt copies of it. Training subprocesses share the session's compilation cache.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer
+from icarus_jax.runfiles import CHECKSUMS, DiskError
+from icarus_jax.runlock import LOCK_NAME, RunLock
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS_PER_IT = 8 * 4
+ITERS = 24
+TINY = ["--preset", "smoke", "--num-envs", "8", "--unroll-length", "4", "--num-minibatches", "1",
+        "--update-epochs", "1", "--hidden", "8,8", "--iterations-per-chunk", "1",
+        "--checkpoint-every-chunks", "1", "--keep-checkpoints", "2", "--eval-every-chunks", "0"]
+
+# The CLI in a fresh interpreter, with the compilation cache of this test session.
+DRIVER = r"""
+import sys, jax
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+from icarus_jax.train.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def _total(iters: int) -> list[str]:
+    return ["--total-steps", str(iters * STEPS_PER_IT)]
+
+
+def _cli_cmd(*args) -> list[str]:
+    return [sys.executable, "-c", DRIVER, jax.config.jax_compilation_cache_dir, *map(str, args)]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The uninterrupted run of ITERS iterations."""
+    run = tmp_path_factory.mktemp("faults") / "reference"
+    out = subprocess.run(_cli_cmd("--out", run, *TINY, *_total(ITERS), "--no-progress"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    return run
+
+
+def _copy(reference: Path, tmp_path: Path) -> Path:
+    dest = tmp_path / "run"
+    shutil.copytree(reference, dest)
+    return dest
+
+
+def _state_arrays(run: Path) -> tuple[int, list[np.ndarray]]:
+    """Every array of the run's newest intact checkpoint (the whole TrainState), read through
+    its manifest, so no config or template is needed."""
+    import orbax.checkpoint as ocp
+    ckpt = TrainCheckpointer(run)
+    step = ckpt.latest()
+    step_dir = ckpt.directory / str(step)
+    manifest = json.loads((step_dir / "manifest" / "metadata").read_text())
+    abstract = {f"leaf_{i:05d}": jax.ShapeDtypeStruct(tuple(m["shape"]), np.dtype(m["dtype"]))
+                for i, m in enumerate(manifest["leaves"]) if np.prod(m["shape"]) > 0}
+    restored = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
+        step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
+    return step, [np.asarray(restored[k]) for k in sorted(restored)]
+
+
+def _metrics(run: Path) -> list[dict]:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k != "wall_s"} for line in lines]
+
+
+def _largest_file(step_dir: Path) -> Path:
+    return max((p for p in step_dir.rglob("*") if p.is_file() and p.name != CHECKSUMS),
+               key=lambda p: p.stat().st_size)
+
+
+def _newest_sealed_step_dir(run: Path) -> Path:
+    return max((p for p in (run / "checkpoints").iterdir() if p.name.isdigit() and (p / CHECKSUMS).exists()),
+               key=lambda p: int(p.name))
+
+
+# -- SIGKILL at 10 random moments, resuming each time ----------------------------------------------
+def _save_in_progress(ck: Path, before: set[str]) -> bool:
+    """An orbax temporary folder, or a new step folder not yet sealed by its checksums."""
+    try:
+        names = os.listdir(ck)
+    except FileNotFoundError:
+        return False
+    return any(".orbax-checkpoint-tmp" in n or (n.isdigit() and n not in before and not (ck / n / CHECKSUMS).exists())
+               for n in names)
+
+
+def _new_sealed_step(ck: Path, before: set[str]) -> bool:
+    try:
+        return any(n.isdigit() and n not in before and (ck / n / CHECKSUMS).exists() for n in os.listdir(ck))
+    except FileNotFoundError:
+        return False
+
+
+def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference, tmp_path):
+    rng = random.Random(2024)
+    plan = ["startup"] * 3 + ["training"] * 3 + ["save"] * 4
+    rng.shuffle(plan)
+    run, ck = tmp_path / "run", tmp_path / "run" / "checkpoints"
+    outputs, inside_save = [], 0
+    for n, kind in enumerate(plan + ["finish"]):
+        if n == len(plan):  # before the last resume: the newest checkpoint is damaged
+            victim = _largest_file(_newest_sealed_step_dir(run))
+            victim.write_bytes(victim.read_bytes()[:100])
+        if n == 3 and run.is_dir():  # as if a kill had landed in the middle of a metrics line
+            with open(run / "metrics.jsonl", "a") as f:
+                f.write('{"iteration": 99, "loss/to')
+        fresh = not (run / "config.json").exists()
+        args = ["--out", run, *TINY, *_total(ITERS // 2)] if fresh else ["--resume", run, *_total(ITERS)]
+        log_path = tmp_path / f"out{n}.txt"
+        with open(log_path, "w") as log_file:
+            proc = subprocess.Popen(_cli_cmd(*args, "--no-progress"), cwd=ROOT, stdout=log_file,
+                                    stderr=subprocess.STDOUT)
+        before = set(os.listdir(ck)) if ck.exists() else set()
+        start = time.monotonic()
+        delay = rng.uniform(0.3, 4.0)
+        settle = rng.uniform(0.0, 0.3)
+        sealed_at = None
+        while proc.poll() is None and kind != "finish":
+            now = time.monotonic()
+            if kind == "startup" and now - start >= delay:
+                break
+            if kind == "save" and _save_in_progress(ck, before):
+                break
+            if kind == "training":
+                if sealed_at is None and _new_sealed_step(ck, before):
+                    sealed_at = now
+                if sealed_at is not None and now - sealed_at >= settle:
+                    break
+            assert now - start < 300, f"kill {n} ({kind}): the moment never came"
+            time.sleep(0.002)
+        if kind == "finish":
+            proc.wait(timeout=600)
+        else:
+            assert proc.poll() is None, f"process {n} ended before its kill:\n{log_path.read_text()}"
+            os.kill(proc.pid, signal.SIGSTOP)  # freeze it, see where it is, then kill it there
+            inside_save += _save_in_progress(ck, before)
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+        outputs.append(log_path.read_text())
+    final = outputs[-1]
+    assert proc.returncode == 0 and "finished" in final, final
+    assert not any("Traceback" in out or "error:" in out for out in outputs), "\n---\n".join(outputs)
+    assert inside_save >= 3, f"only {inside_save} of the kills landed inside a save"
+    everything = "\n".join(outputs)
+    assert "taking over the stale lock of pid" in everything  # a killed process's lock
+    assert "dropped a torn last line" in everything
+    assert "is not intact" in final and "using checkpoint" in final
+    # the override was applied once, printed and recorded; later resumes were told it is in place
+    assert "resume overrides (recorded in config.json): total_steps" in everything
+    doc = json.loads((run / "config.json").read_text())
+    assert doc["total_steps"] == ITERS * STEPS_PER_IT
+    assert [h["changes"] for h in doc["resume_overrides"]] == [
+        {"total_steps": [ITERS // 2 * STEPS_PER_IT, ITERS * STEPS_PER_IT]}]
+    # ...and the run ends where the uninterrupted one did, bit for bit: the whole training state
+    step_a, a = _state_arrays(reference)
+    step_b, b = _state_arrays(run)
+    assert step_a == step_b == ITERS and len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert (run / "policy" / "policy.msgpack").read_bytes() == (reference / "policy" / "policy.msgpack").read_bytes()
+    # the metrics log reads as one run: every iteration once, each record as the uninterrupted run's
+    assert _metrics(run) == _metrics(reference)
+
+
+# -- corrupted files: one line naming the file, exit 2 ---------------------------------------------
+def _train_cli(argv, capsys) -> tuple[int, str, str]:
+    from icarus_jax.train.cli import main
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _one_line_error(err: str, *needles: str) -> None:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def _garble(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: max(1, path.stat().st_size // 2)])
+
+
+def _replace_third_line(path: Path) -> None:
+    lines = path.read_text().splitlines(keepends=True)
+    lines[2] = "{oops\n"
+    path.write_text("".join(lines))
+
+
+def _truncate_all_checkpoints(run: Path) -> None:
+    for step_dir in (run / "checkpoints").iterdir():
+        if step_dir.name.isdigit():
+            victim = _largest_file(step_dir)
+            victim.write_bytes(victim.read_bytes()[:100])
+
+
+def _unseal_all_checkpoints(run: Path) -> None:
+    for step_dir in (run / "checkpoints").iterdir():
+        if step_dir.name.isdigit():
+            (step_dir / CHECKSUMS).unlink()
+
+
+@pytest.mark.parametrize("damage, needles", [
+    (lambda r: _garble(r / "config.json"), ["config.json: not valid JSON"]),
+    (lambda r: (r / "config.json").write_text(json.dumps({**json.loads((r / "config.json").read_text()), "bogus": 1})),
+     ["config.json: not a valid run config", "bogus"]),
+    (lambda r: ((r / "best").mkdir(), (r / "best" / "eval.json").write_text('{"kpis": {"gra')),
+     ["best/eval.json: not valid JSON"]),
+    (lambda r: _replace_third_line(r / "metrics.jsonl"), ["metrics.jsonl line 3: not a JSON record"]),
+    (_truncate_all_checkpoints, ["no intact checkpoint to resume from", f"newest, {ITERS}:", "truncated"]),
+    (_unseal_all_checkpoints, ["no intact checkpoint to resume from", "its save did not finish"]),
+], ids=["config-garbled", "config-foreign-field", "best-eval-garbled", "metrics-middle-line",
+        "checkpoints-truncated", "checkpoints-unsealed"])
+def test_corrupt_run_file_is_one_line_and_exit_2(reference, tmp_path, capsys, damage, needles):
+    run = _copy(reference, tmp_path)
+    damage(run)
+    rc, _, err = _train_cli(["--resume", run, "--no-progress"], capsys)
+    assert rc == 2
+    _one_line_error(err, str(run), *needles)
+
+
+def _flip_byte(path: Path) -> None:
+    blob = bytearray(path.read_bytes())
+    blob[len(blob) // 2] ^= 0x01
+    path.write_bytes(bytes(blob))
+
+
+@pytest.mark.parametrize("damage, needles", [
+    (lambda p: _garble(p / "policy.msgpack"), ["policy.msgpack: does not match the checksum"]),
+    (lambda p: _flip_byte(p / "policy.msgpack"), ["policy.msgpack: does not match the checksum"]),
+    (lambda p: _garble(p / "policy.json"), ["policy.json: not valid JSON"]),
+    (lambda p: (p / "policy.msgpack").unlink(), ["policy.msgpack: missing"]),
+], ids=["params-truncated", "params-bit-flip", "meta-garbled", "params-missing"])
+def test_corrupt_policy_file_is_one_line_and_exit_2(reference, tmp_path, capsys, damage, needles):
+    from icarus_jax.eval.cli import main as eval_main
+    policy = _copy(reference, tmp_path) / "policy"
+    damage(policy)
+    assert eval_main([str(policy)]) == 2
+    _one_line_error(capsys.readouterr().err, *needles)
+
+
+# -- flags on --resume ----------------------------------------------------------------------------
+def test_resume_fields_are_partitioned():
+    import dataclasses
+    from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, TrainConfig
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert not RESUME_OVERRIDABLE & set(RESUME_FIXED)
+    assert RESUME_OVERRIDABLE | set(RESUME_FIXED) == names  # a new field must be classified
+
+
+@pytest.mark.parametrize("flags, needles", [
+    (["--num-envs", "16"], ["--num-envs 16: cannot change on --resume", "the run has 8", "env batch"]),
+    (["--hidden", "16,16"], ["--hidden (16, 16): cannot change on --resume", "parameter shapes"]),
+    (["--lr-schedule", "linear"], ["--lr-schedule 'linear': cannot change on --resume", "optimizer state"]),
+    (["--preset", "smoke"], ["--preset cannot be used with --resume"]),
+    (["--out", "elsewhere"], ["--out cannot be used with --resume"]),
+    (["--total-steps", "64"], ["--total-steps 64: the run has already done 768 env steps"]),
+])
+def test_resume_flag_that_cannot_apply_is_one_line_and_exit_2(reference, tmp_path, capsys, flags, needles):
+    run = _copy(reference, tmp_path)
+    before = (run / "config.json").read_text()
+    rc, _, err = _train_cli(["--resume", run, "--no-progress", *flags], capsys)
+    assert rc == 2
+    _one_line_error(err, *needles)
+    assert (run / "config.json").read_text() == before
+
+
+# -- one writer per run ---------------------------------------------------------------------------
+def test_run_in_use_is_refused(reference, tmp_path, capsys):
+    run = _copy(reference, tmp_path)
+    with RunLock(run):  # this process holds it: a second writer (another open file) is refused
+        for argv in (["--resume", run], ["--out", run, *TINY]):
+            rc, _, err = _train_cli([*argv, "--no-progress"], capsys)
+            assert rc == 2
+            _one_line_error(err, f"{run} is in use by pid {os.getpid()} on {socket.gethostname()}")
+    assert not (run / LOCK_NAME).exists()
+
+
+def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / LOCK_NAME).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(), "started": 0}))
+    said = []
+    with RunLock(tmp_path, log=said.append):
+        owner = json.loads((tmp_path / LOCK_NAME).read_text())
+        assert owner["pid"] == os.getpid()
+    assert len(said) == 1 and f"taking over the stale lock of pid {dead.pid}" in said[0]
+    assert not (tmp_path / LOCK_NAME).exists()
+
+
+# -- a disk that refuses writes: the last good checkpoint is kept, one line, non-zero exit ---------
+SMALL = {"a": np.arange(2048, dtype=np.float32), "b": np.ones((3, 4), np.int32)}
+
+
+def _refuse(code: int):
+    def fail(path, *args, **kwargs):
+        raise OSError(code, os.strerror(code), str(path))
+    return fail
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS, errno.EACCES])
+def test_failed_save_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, code):
+    import icarus_jax.checkpoint as checkpoint
+    ckpt = TrainCheckpointer(tmp_path)
+    ckpt.save(1, SMALL)
+    monkeypatch.setattr(checkpoint, "write_checksums", _refuse(code))
+    with pytest.raises(DiskError) as info:
+        ckpt.save(2, {k: v + 1 for k, v in SMALL.items()})
+    message = str(info.value)
+    assert "\n" not in message and os.strerror(code) in message and errno.errorcode[code] in message
+    assert "the last good checkpoint (iteration 1) is kept" in message
+    assert TrainCheckpointer(tmp_path).steps() == [1]  # the partial one is gone
+    state, step = TrainCheckpointer(tmp_path, log=lambda _: None).restore(SMALL)
+    assert step == 1
+    np.testing.assert_array_equal(np.asarray(state["a"]), SMALL["a"])
+
+
+def test_failed_write_inside_orbax_is_a_disk_error(tmp_path, monkeypatch):
+    """tensorstore reports a full disk as a message, not an OSError; its half-written folder goes."""
+    import orbax.checkpoint as ocp
+    ckpt = TrainCheckpointer(tmp_path)
+    ckpt.save(1, SMALL)
+
+    def full_disk(self, directory, *args, **kwargs):
+        partial = Path(f"{directory}.orbax-checkpoint-tmp-1234")
+        partial.mkdir()
+        (partial / "chunk").write_bytes(b"\0" * 10)
+        raise ValueError(f"Error writing local file {partial}/chunk: No space left on device [OS error: 28]")
+
+    monkeypatch.setattr(ocp.Checkpointer, "save", full_disk)
+    with pytest.raises(DiskError, match="saving checkpoint 2 failed: No space left on device; the last good"):
+        ckpt.save(2, SMALL)
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["1"]
+
+
+def test_full_disk_mid_run_exits_4_with_one_line_and_keeps_the_last_good(reference, tmp_path, capsys,
+                                                                         monkeypatch):
+    """A resume that falls back over a damaged newest checkpoint, trains, and cannot save."""
+    import icarus_jax.checkpoint as checkpoint
+    run = _copy(reference, tmp_path)
+    victim = _largest_file(run / "checkpoints" / str(ITERS))
+    victim.write_bytes(victim.read_bytes()[:100])
+    monkeypatch.setattr(checkpoint, "write_checksums", _refuse(errno.ENOSPC))
+    rc, out, err = _train_cli(["--resume", run, "--no-progress"], capsys)
+    assert rc == 4
+    assert f"checkpoint {ITERS} of {run} is not intact" in out and f"using checkpoint {ITERS - 1}" in out
+    _one_line_error(err, f"saving checkpoint {ITERS} failed: No space left on device (ENOSPC)",
+                    f"the last good checkpoint (iteration {ITERS - 1}) is kept")
+    assert TrainCheckpointer(run).latest() == ITERS - 1
+    assert (run / "corrupt_checkpoints" / str(ITERS)).is_dir()
+    assert not (run / LOCK_NAME).exists()
+
+
+def test_read_only_run_folder_exits_4(tmp_path, capsys, monkeypatch):
+    import icarus_jax.train.loop as loop
+    monkeypatch.setattr(loop, "write_json", _refuse(errno.EROFS))
+    rc, _, err = _train_cli(["--out", tmp_path / "new", *TINY, "--no-progress"], capsys)
+    assert rc == 4
+    _one_line_error(err, f"writing {tmp_path / 'new' / 'config.json'} failed: Read-only file system (EROFS)")
+
+
+def test_checkpoint_checks(tmp_path):
+    """Unit checks of the seal: a flipped byte, a missing file, no seal, the newest intact wins."""
+    said = []
+    ckpt = TrainCheckpointer(tmp_path, keep=3, log=said.append)
+    for step in (1, 2, 3):
+        ckpt.save(step, {k: v + step for k, v in SMALL.items()})
+    _flip_byte(_largest_file(tmp_path / "checkpoints" / "3"))
+    (tmp_path / "checkpoints" / "2" / CHECKSUMS).unlink()
+    fresh = TrainCheckpointer(tmp_path, log=said.append)
+    assert "does not match its checksum" in fresh.problem(3)
+    assert "its save did not finish" in fresh.problem(2)
+    state, step = fresh.restore(SMALL)
+    assert step == 1 and len(said) == 2 and "checkpoint 3" in said[0] and "checkpoint 2" in said[1]
+    np.testing.assert_array_equal(np.asarray(state["a"]), SMALL["a"] + 1)
+    shutil.rmtree(tmp_path / "checkpoints" / "1" / "state")
+    with pytest.raises(CheckpointError, match="no intact checkpoint to resume from .newest, 3:"):
+        TrainCheckpointer(tmp_path, log=said.append).restore(SMALL)
