@@ -253,6 +253,20 @@ class TrainCheckpointer:
         restored = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
         return from_saveable(restored, manifest, template)
 
+    def arrays(self, step: int | None = None) -> tuple[int, list[np.ndarray]]:
+        """(iteration, every array of the newest intact checkpoint in manifest order), read
+        through its manifest without a config: to compare two runs' whole training states."""
+        step = self.latest() if step is None else step
+        if step is None:
+            raise CheckpointError(f"{self.run_dir}: no intact checkpoint")
+        ckptr, ocp = self._checkpointer(), self._ocp
+        step_dir = self.directory / str(step)
+        manifest = ckptr.restore(step_dir, args=ocp.args.Composite(manifest=ocp.args.JsonRestore()))["manifest"]
+        abstract = {f"leaf_{i:05d}": jax.ShapeDtypeStruct(tuple(m["shape"]), np.dtype(m["dtype"]))
+                    for i, m in enumerate(manifest["leaves"]) if int(np.prod(m["shape"]))}
+        restored = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
+        return step, [np.asarray(restored[k]) for k in sorted(restored)]
+
     def close(self) -> None:
         if self._orbax is not None:
             self._orbax.close()

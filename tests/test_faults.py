@@ -30,10 +30,12 @@ from icarus_jax.runfiles import CHECKSUMS, DiskError
 from icarus_jax.runlock import LOCK_NAME, RunLock
 
 ROOT = Path(__file__).resolve().parents[1]
-STEPS_PER_IT = 8 * 4
+# test_resume's RESUME_CFG as flags (the same compiled chunk, so one compile serves both files),
+# with a checkpoint every chunk of 2 iterations and the two newest kept.
+STEPS_PER_IT = 16 * 8
 ITERS = 24
-TINY = ["--preset", "smoke", "--num-envs", "8", "--unroll-length", "4", "--num-minibatches", "1",
-        "--update-epochs", "1", "--hidden", "8,8", "--iterations-per-chunk", "1",
+TINY = ["--preset", "smoke", "--num-envs", "16", "--unroll-length", "8", "--num-minibatches", "2",
+        "--update-epochs", "1", "--hidden", "32,32", "--iterations-per-chunk", "2",
         "--checkpoint-every-chunks", "1", "--keep-checkpoints", "2", "--eval-every-chunks", "0"]
 
 # The CLI in a fresh interpreter, with the compilation cache of this test session.
@@ -54,14 +56,32 @@ def _cli_cmd(*args) -> list[str]:
     return [sys.executable, "-c", DRIVER, jax.config.jax_compilation_cache_dir, *map(str, args)]
 
 
+class _Reference:
+    """The uninterrupted run of ITERS iterations, started at once in its own process (it trains
+    beside the first test's kills) and waited for by the tests that read it."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._log = open(path.parent / "reference.txt", "w")
+        self._proc = subprocess.Popen(_cli_cmd("--out", path, *TINY, *_total(ITERS), "--no-progress"), cwd=ROOT,
+                                      stdout=self._log, stderr=subprocess.STDOUT)
+
+    def done(self) -> Path:
+        if self._proc.returncode is None:
+            self._proc.wait(timeout=600)
+            self._log.close()
+        assert self._proc.returncode == 0, (self.path.parent / "reference.txt").read_text()[-3000:]
+        return self.path
+
+
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> Path:
-    """The uninterrupted run of ITERS iterations."""
-    run = tmp_path_factory.mktemp("faults") / "reference"
-    out = subprocess.run(_cli_cmd("--out", run, *TINY, *_total(ITERS), "--no-progress"), cwd=ROOT,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    return run
+def reference_run(tmp_path_factory) -> _Reference:
+    return _Reference(tmp_path_factory.mktemp("faults") / "reference")
+
+
+@pytest.fixture
+def reference(reference_run) -> Path:
+    return reference_run.done()
 
 
 def _copy(reference: Path, tmp_path: Path) -> Path:
@@ -70,28 +90,14 @@ def _copy(reference: Path, tmp_path: Path) -> Path:
     return dest
 
 
-def _state_arrays(run: Path) -> tuple[int, list[np.ndarray]]:
-    """Every array of the run's newest intact checkpoint (the whole TrainState), read through
-    its manifest, so no config or template is needed."""
-    import orbax.checkpoint as ocp
-    ckpt = TrainCheckpointer(run)
-    step = ckpt.latest()
-    step_dir = ckpt.directory / str(step)
-    manifest = json.loads((step_dir / "manifest" / "metadata").read_text())
-    abstract = {f"leaf_{i:05d}": jax.ShapeDtypeStruct(tuple(m["shape"]), np.dtype(m["dtype"]))
-                for i, m in enumerate(manifest["leaves"]) if np.prod(m["shape"]) > 0}
-    restored = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
-        step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
-    return step, [np.asarray(restored[k]) for k in sorted(restored)]
-
-
 def _metrics(run: Path) -> list[dict]:
     lines = (run / "metrics.jsonl").read_text().splitlines()
     return [{k: v for k, v in json.loads(line).items() if k != "wall_s"} for line in lines]
 
 
-def _largest_file(step_dir: Path) -> Path:
-    return max((p for p in step_dir.rglob("*") if p.is_file() and p.name != CHECKSUMS),
+def _array_file(step_dir: Path) -> Path:
+    """The largest array data file of a checkpoint (orbax's OCDBT data under .../d/)."""
+    return max((p for p in step_dir.rglob("*") if p.is_file() and p.parent.name == "d"),
                key=lambda p: p.stat().st_size)
 
 
@@ -118,19 +124,27 @@ def _new_sealed_step(ck: Path, before: set[str]) -> bool:
         return False
 
 
-def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference, tmp_path):
+def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_path):
+    """Ten SIGKILLs: five at random moments of start-up (imports, lock, config, restore, metrics
+    rewind, compilation), two at random moments of training, three inside saves (the process is
+    frozen with SIGSTOP where a save is seen in progress, then killed there). Along the way: the
+    first start asks for half the steps and a resume extends them (--total-steps, on every
+    resume), a torn metrics line is left as a kill would, and before the last resume the newest
+    checkpoint's array file is truncated. Every resume must succeed, and the run must end in the
+    uninterrupted run's state, bit for bit."""
     rng = random.Random(2024)
-    plan = ["startup"] * 3 + ["training"] * 3 + ["save"] * 4
+    plan = ["startup"] * 5 + ["training"] * 2 + ["save"] * 3
     rng.shuffle(plan)
     run, ck = tmp_path / "run", tmp_path / "run" / "checkpoints"
-    outputs, inside_save = [], 0
+    outputs, inside_save, startup_s, torn = [], 0, 6.0, False
     for n, kind in enumerate(plan + ["finish"]):
-        if n == len(plan):  # before the last resume: the newest checkpoint is damaged
-            victim = _largest_file(_newest_sealed_step_dir(run))
-            victim.write_bytes(victim.read_bytes()[:100])
-        if n == 3 and run.is_dir():  # as if a kill had landed in the middle of a metrics line
+        if kind == "finish":  # the newest checkpoint is damaged: the last resume must fall back
+            victim = _array_file(_newest_sealed_step_dir(run))
+            victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+        if n >= 3 and not torn and (run / "metrics.jsonl").exists():  # as if killed mid-line
             with open(run / "metrics.jsonl", "a") as f:
                 f.write('{"iteration": 99, "loss/to')
+            torn = True
         fresh = not (run / "config.json").exists()
         args = ["--out", run, *TINY, *_total(ITERS // 2)] if fresh else ["--resume", run, *_total(ITERS)]
         log_path = tmp_path / f"out{n}.txt"
@@ -139,15 +153,16 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference, tmp_path)
                                     stderr=subprocess.STDOUT)
         before = set(os.listdir(ck)) if ck.exists() else set()
         start = time.monotonic()
-        delay = rng.uniform(0.3, 4.0)
-        settle = rng.uniform(0.0, 0.3)
-        sealed_at = None
+        delay, settle, sealed_at = rng.uniform(0.2, startup_s), rng.uniform(0.0, 1.0), None
         while proc.poll() is None and kind != "finish":
             now = time.monotonic()
             if kind == "startup" and now - start >= delay:
                 break
-            if kind == "save" and _save_in_progress(ck, before):
-                break
+            saving = _save_in_progress(ck, before)
+            if saving:
+                startup_s = min(startup_s, now - start) if kind != "startup" else startup_s
+                if kind == "save":
+                    break
             if kind == "training":
                 if sealed_at is None and _new_sealed_step(ck, before):
                     sealed_at = now
@@ -160,27 +175,29 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference, tmp_path)
         else:
             assert proc.poll() is None, f"process {n} ended before its kill:\n{log_path.read_text()}"
             os.kill(proc.pid, signal.SIGSTOP)  # freeze it, see where it is, then kill it there
-            inside_save += _save_in_progress(ck, before)
+            in_save = _save_in_progress(ck, before)
+            inside_save += in_save
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(timeout=60)
+            print(f"kill {n} ({kind}) after {time.monotonic() - start:.1f} s{', inside a save' if in_save else ''}")
         outputs.append(log_path.read_text())
-    final = outputs[-1]
+    final, everything = outputs[-1], "\n".join(outputs)
     assert proc.returncode == 0 and "finished" in final, final
-    assert not any("Traceback" in out or "error:" in out for out in outputs), "\n---\n".join(outputs)
+    assert "Traceback" not in everything and "error:" not in everything, everything
     assert inside_save >= 3, f"only {inside_save} of the kills landed inside a save"
-    everything = "\n".join(outputs)
     assert "taking over the stale lock of pid" in everything  # a killed process's lock
     assert "dropped a torn last line" in everything
-    assert "is not intact" in final and "using checkpoint" in final
-    # the override was applied once, printed and recorded; later resumes were told it is in place
+    assert "is not intact" in final and "truncated" in final and "using checkpoint" in final
+    # the extension was applied once, printed and recorded; later resumes were told it holds
     assert "resume overrides (recorded in config.json): total_steps" in everything
     doc = json.loads((run / "config.json").read_text())
     assert doc["total_steps"] == ITERS * STEPS_PER_IT
     assert [h["changes"] for h in doc["resume_overrides"]] == [
         {"total_steps": [ITERS // 2 * STEPS_PER_IT, ITERS * STEPS_PER_IT]}]
     # ...and the run ends where the uninterrupted one did, bit for bit: the whole training state
-    step_a, a = _state_arrays(reference)
-    step_b, b = _state_arrays(run)
+    reference = reference_run.done()
+    step_a, a = TrainCheckpointer(reference).arrays()
+    step_b, b = TrainCheckpointer(run).arrays()
     assert step_a == step_b == ITERS and len(a) == len(b)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
@@ -217,7 +234,7 @@ def _replace_third_line(path: Path) -> None:
 def _truncate_all_checkpoints(run: Path) -> None:
     for step_dir in (run / "checkpoints").iterdir():
         if step_dir.name.isdigit():
-            victim = _largest_file(step_dir)
+            victim = _array_file(step_dir)
             victim.write_bytes(victim.read_bytes()[:100])
 
 
@@ -276,12 +293,12 @@ def test_resume_fields_are_partitioned():
 
 
 @pytest.mark.parametrize("flags, needles", [
-    (["--num-envs", "16"], ["--num-envs 16: cannot change on --resume", "the run has 8", "env batch"]),
+    (["--num-envs", "32"], ["--num-envs 32: cannot change on --resume", "the run has 16", "env batch"]),
     (["--hidden", "16,16"], ["--hidden (16, 16): cannot change on --resume", "parameter shapes"]),
     (["--lr-schedule", "linear"], ["--lr-schedule 'linear': cannot change on --resume", "optimizer state"]),
     (["--preset", "smoke"], ["--preset cannot be used with --resume"]),
     (["--out", "elsewhere"], ["--out cannot be used with --resume"]),
-    (["--total-steps", "64"], ["--total-steps 64: the run has already done 768 env steps"]),
+    (["--total-steps", "64"], ["--total-steps 64: the run has already done 3,072 env steps"]),
 ])
 def test_resume_flag_that_cannot_apply_is_one_line_and_exit_2(reference, tmp_path, capsys, flags, needles):
     run = _copy(reference, tmp_path)
@@ -360,21 +377,17 @@ def test_failed_write_inside_orbax_is_a_disk_error(tmp_path, monkeypatch):
     assert sorted(os.listdir(tmp_path / "checkpoints")) == ["1"]
 
 
-def test_full_disk_mid_run_exits_4_with_one_line_and_keeps_the_last_good(reference, tmp_path, capsys,
-                                                                         monkeypatch):
-    """A resume that falls back over a damaged newest checkpoint, trains, and cannot save."""
+def test_full_disk_at_the_end_exits_4_with_one_line_and_keeps_the_checkpoint(reference, tmp_path, capsys,
+                                                                             monkeypatch):
+    """Through the CLI: the policy written when a run ends meets a full disk."""
     import icarus_jax.checkpoint as checkpoint
     run = _copy(reference, tmp_path)
-    victim = _largest_file(run / "checkpoints" / str(ITERS))
-    victim.write_bytes(victim.read_bytes()[:100])
-    monkeypatch.setattr(checkpoint, "write_checksums", _refuse(errno.ENOSPC))
-    rc, out, err = _train_cli(["--resume", run, "--no-progress"], capsys)
+    monkeypatch.setattr(checkpoint, "atomic_write", _refuse(errno.ENOSPC))
+    rc, _, err = _train_cli(["--resume", run, "--no-progress"], capsys)
     assert rc == 4
-    assert f"checkpoint {ITERS} of {run} is not intact" in out and f"using checkpoint {ITERS - 1}" in out
-    _one_line_error(err, f"saving checkpoint {ITERS} failed: No space left on device (ENOSPC)",
-                    f"the last good checkpoint (iteration {ITERS - 1}) is kept")
-    assert TrainCheckpointer(run).latest() == ITERS - 1
-    assert (run / "corrupt_checkpoints" / str(ITERS)).is_dir()
+    _one_line_error(err, f"writing {run / 'policy' / 'policy.msgpack'} failed: No space left on device (ENOSPC)",
+                    f"the last good checkpoint (iteration {ITERS}) is kept")
+    assert TrainCheckpointer(run).latest() == ITERS
     assert not (run / LOCK_NAME).exists()
 
 
@@ -392,7 +405,7 @@ def test_checkpoint_checks(tmp_path):
     ckpt = TrainCheckpointer(tmp_path, keep=3, log=said.append)
     for step in (1, 2, 3):
         ckpt.save(step, {k: v + step for k, v in SMALL.items()})
-    _flip_byte(_largest_file(tmp_path / "checkpoints" / "3"))
+    _flip_byte(_array_file(tmp_path / "checkpoints" / "3"))
     (tmp_path / "checkpoints" / "2" / CHECKSUMS).unlink()
     fresh = TrainCheckpointer(tmp_path, log=said.append)
     assert "does not match its checksum" in fresh.problem(3)

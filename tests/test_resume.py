@@ -157,20 +157,21 @@ def test_resume_bad_directory_exits_2(tmp_path, make_dir, message):
     assert message in out.stderr and "Traceback" not in out.stderr
 
 
-def test_truncated_checkpoint_exits_2(tmp_path):
+def test_no_intact_checkpoint_exits_2(tmp_path):
+    """Every checkpoint's array files truncated: one line naming the run, exit 2 (one damaged
+    newest checkpoint falls back to an older one instead: tests/test_faults.py)."""
     run = tmp_path / "run"
     cfg = dataclasses.replace(RESUME_CFG, total_steps=2 * RESUME_CFG.steps_per_iteration)
     train(cfg, run, show_progress=False)
-    (run / "config.json").write_text(json.dumps(dataclasses.replace(cfg, total_steps=4 * cfg.steps_per_iteration).to_json()))
-    # truncate every array file of the newest checkpoint
-    newest = max((p for p in (run / "checkpoints").iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
-    for f in newest.rglob("*"):
-        if f.is_file() and f.stat().st_size > 64 and f.suffix not in (".json",) and "manifest" not in str(f):
-            f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    for step_dir in (run / "checkpoints").iterdir():
+        for f in step_dir.rglob("*"):
+            if f.is_file() and f.parent.name == "d":
+                f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
     out = subprocess.run([sys.executable, "-m", "icarus_jax.train", "--resume", str(run)],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 2, out.stderr[-2000:]
-    assert out.stderr.strip().splitlines()[-1].startswith("error:") and "Traceback" not in out.stderr
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {run}: no intact checkpoint") and "Traceback" not in out.stderr
 
 
 def test_existing_run_is_not_overwritten(tmp_path):
