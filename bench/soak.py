@@ -4,7 +4,8 @@ end of its steps, then once uninterrupted, and check that both end in the same t
     python -m bench.soak --total-steps 1_500_000 --out runs/soak        # ~20 min, 2-core CPU
     python -m bench.soak --total-steps 300_000 --min-s 20 --max-s 60    # a short one (~4 min)
 
-Each attempt runs `timeout -s TERM T python -m icarus_jax.train ...` with T drawn uniformly from
+The uninterrupted run goes first (it also fills the compilation cache the attempts read). Each
+attempt runs `timeout -s TERM T python -m icarus_jax.train ...` with T drawn uniformly from
 [--min-s, --max-s]: the signal lands anywhere, in imports, compilation, a chunk or a save (where
 the SIGTERM handler is not installed yet, it kills the process). `--signal KILL` or `mixed` sends
 SIGKILL instead, or each in turn. An attempt must end by the timeout or by finishing, never with
@@ -74,6 +75,14 @@ def soak(train_args: list[str], out: Path, min_s: float, max_s: float, signal_mo
     for p in (interrupted, reference):
         shutil.rmtree(p, ignore_errors=True)
     env = _env(cache)
+    # The uninterrupted run first: it also fills the compilation cache every attempt then reads.
+    t0 = time.monotonic()
+    done = subprocess.run(_train_cmd(["--out", str(reference), *train_args]), env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"soak: the uninterrupted run failed:\n{(done.stdout + done.stderr)[-3000:]}")
+    reference_wall = time.monotonic() - t0
+    print(json.dumps({"reference_wall_s": round(reference_wall, 1)}), flush=True)
+
     attempts = []
     floor = min_s
     t_soak = time.monotonic()
@@ -104,11 +113,6 @@ def soak(train_args: list[str], out: Path, min_s: float, max_s: float, signal_mo
             floor = min(floor * 1.5, 3600.0)  # signalled before its first save: give the next one longer
     interrupted_wall = time.monotonic() - t_soak
 
-    t0 = time.monotonic()
-    done = subprocess.run(_train_cmd(["--out", str(reference), *train_args]), env=env, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise SystemExit(f"soak: the uninterrupted run failed:\n{(done.stdout + done.stderr)[-3000:]}")
-    reference_wall = time.monotonic() - t0
     result = {"train_args": train_args, "attempts": len(attempts),
               "signalled": sum(a["rc"] != 0 for a in attempts),
               "clean_stops": sum(a["clean_stop"] for a in attempts),

@@ -134,7 +134,7 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, ove
         why = disk_error(err)
         if why is None:
             raise
-        kept = checkpointer.kept() if checkpointer is not None else "nothing was saved"
+        kept = checkpointer.kept() if checkpointer is not None else "the run folder was not changed"
         raise DiskError(f"writing {err.filename or run_dir} failed: {why}; {kept}") from None
 
 
