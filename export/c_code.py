@@ -2,8 +2,8 @@
 
 `void icarus_policy(const float obs[73], float action[4])` runs the MLP with two stack buffers
 of the widest layer (no allocation, no globals written, reentrant) and calls only `tanhf`.
-The inner loop walks a kernel row (`W[i][0..n_out)`), which compilers vectorize at -O2 without
-reordering any sum, so the result is the same on every optimization level.
+Each layer is its own function with constant sizes; its inner loop walks a kernel row
+(`w[i * n_out + j]` for all j), which compilers vectorize at -O2 without reordering any sum.
 Compiling the source with `-DICARUS_POLICY_BENCH` adds a `main` that times one call (C99 `clock`).
 """
 
@@ -85,27 +85,30 @@ def source_text(layers: list[Layer], description: str) -> str:
         parts.append(f"\n/* layer {i}: {n_in} -> {n_out}; kernel row-major: w[i * n_out + j] takes input i to output j */\n")
         parts.append(_array(f"icarus_w{i}", w, f"[{n_in} * {n_out}]"))
         parts.append(_array(f"icarus_b{i}", b, f"[{n_out}]"))
-    parts.append("""
-/* out = tanh(in @ kernel + bias); `kernel` is n_in rows of n_out floats. */
-static void dense_tanh(const float *in, int n_in, const float *kernel, const float *bias, int n_out,
-                       float *out)
-{
+    for i, (w, _) in enumerate(layers):
+        n_in, n_out = w.shape
+        # Constant sizes and restrict pointers let the compiler vectorize the row loop at -O2.
+        parts.append(f"""
+/* layer {i}: out = tanh(in @ w{i} + b{i}) */
+static void icarus_layer{i}(const float *restrict in, float *restrict out)
+{{
     int i, j;
-    for (j = 0; j < n_out; ++j) {
-        out[j] = bias[j];
-    }
-    for (i = 0; i < n_in; ++i) {
+    for (j = 0; j < {n_out}; ++j) {{
+        out[j] = icarus_b{i}[j];
+    }}
+    for (i = 0; i < {n_in}; ++i) {{
         const float x = in[i];
-        const float *row = kernel + (long)i * n_out;
-        for (j = 0; j < n_out; ++j) {
+        const float *restrict row = icarus_w{i} + i * {n_out};
+        for (j = 0; j < {n_out}; ++j) {{
             out[j] += x * row[j];
-        }
-    }
-    for (j = 0; j < n_out; ++j) {
+        }}
+    }}
+    for (j = 0; j < {n_out}; ++j) {{
         out[j] = tanhf(out[j]);
-    }
-}
-
+    }}
+}}
+""")
+    parts.append("""
 void icarus_policy(const float obs[ICARUS_OBS_SIZE], float action[ICARUS_ACTION_SIZE])
 {
     float a[ICARUS_MAX_WIDTH];
@@ -114,10 +117,9 @@ void icarus_policy(const float obs[ICARUS_OBS_SIZE], float action[ICARUS_ACTION_
     # Ping-pong between the two buffers; the first layer reads obs, the last writes action.
     buffers = ["a", "b"]
     src = "obs"
-    for i, (w, _) in enumerate(layers):
-        n_in, n_out = w.shape
+    for i in range(len(layers)):
         dst = "action" if i == len(layers) - 1 else buffers[i % 2]
-        parts.append(f"    dense_tanh({src}, {n_in}, icarus_w{i}, icarus_b{i}, {n_out}, {dst});\n")
+        parts.append(f"    icarus_layer{i}({src}, {dst});\n")
         src = dst
     if len(layers) == 1:
         parts.append("    (void)a;\n    (void)b;\n")

@@ -97,6 +97,7 @@ def _run(args: argparse.Namespace) -> int:
     from icarus_jax.export import c_code, interface, weights
 
     source = str(pretrained_path()) if args.pretrained else args.target
+    label = "the pretrained policy shipped in icarus_jax" if args.pretrained else args.target
     try:
         policy_fn, params, meta = weights.load(source)
         layers = weights.policy_layers(params)
@@ -105,8 +106,8 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError(f"{source}: cannot export a policy ({err})") from err
     sizes = [weights.OBS_SIZE] + [int(b.shape[0]) for _, b in layers]
     action_mode = (meta.get("config") or {}).get("action_mode", "ctbr")
-    description = (f"Policy from {Path(meta.get('directory', source)).name or source}, iteration "
-                   f"{meta.get('iteration', '?')}, action mode {action_mode!r}.")
+    description = f"Policy: {label}, iteration {meta.get('iteration', '?')}, action mode {action_mode!r}."
+    description = " ".join(description.replace("*/", "* /").split())  # one line, safe in C comments
 
     written: list[Path] = []
 
@@ -138,7 +139,7 @@ def _run(args: argparse.Namespace) -> int:
     ref_text = interface.render_reference(interface.reference_constants(action_mode), description)
     for folder, files in folders.items():
         files = {**files, "interface": interface.INTERFACE_FILE, "numpy_reference": REFERENCE_FILE}
-        doc = interface.interface_document(meta, sizes, files)
+        doc = interface.interface_document(meta, sizes, files, label)
         write(folder / interface.INTERFACE_FILE, (json.dumps(doc, indent=2) + "\n").encode())
         write(folder / REFERENCE_FILE, ref_text.encode())
     for path in written:

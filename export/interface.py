@@ -119,8 +119,17 @@ def action_semantics(action_mode: str) -> dict[str, Any]:
         for i, (n, (x, y), s) in enumerate(zip(names, xy, sign))]}
 
 
-def interface_document(meta: dict[str, Any], layers_sizes: list[int], files: dict[str, str]) -> dict[str, Any]:
-    """The JSON written beside the exports."""
+FRAMES = {
+    "world": "z up; positions relative to the course start where the group says so",
+    "B": "body: x forward, y left, z up",
+    "gate1": "the next gate's frame: origin at its centre, x along its direction of travel, z up",
+    "-": "not a vector",
+}
+
+
+def interface_document(meta: dict[str, Any], layers_sizes: list[int], files: dict[str, str],
+                       source: str) -> dict[str, Any]:
+    """The JSON written beside the exports; `source` names the policy as the user gave it."""
     from icarus_jax.envs.drone import DroneParams
     from icarus_jax.envs.stages import STAGE_SETS
 
@@ -132,7 +141,7 @@ def interface_document(meta: dict[str, Any], layers_sizes: list[int], files: dic
     return {
         "format": INTERFACE_FORMAT,
         "policy": {
-            "source": meta.get("directory"), "iteration": meta.get("iteration"),
+            "source": source, "iteration": meta.get("iteration"),
             "env_steps": meta.get("env_steps"), "grade": (meta.get("kpis") or {}).get("grade"),
             "function": "action = tanh(mean(obs)): the deterministic policy, raw (before smoothing)",
             "layers": layers_sizes, "activation": "tanh", "files": files,
@@ -142,7 +151,7 @@ def interface_document(meta: dict[str, Any], layers_sizes: list[int], files: dic
         "observation": {
             "size": c["OBS_SIZE"], "dtype": "float32",
             "encoding": "obs[group] = quantity / scale, then every value clipped to [-clip, clip]",
-            "clip": c["OBS_CLIP"], "groups": observation_layout(),
+            "clip": c["OBS_CLIP"], "frames": FRAMES, "groups": observation_layout(),
             "gate_time_budget_steps": c["GATE_TIME_BUDGET_STEPS"],
             "episode_start": "steps = steps_since_gate = next_gate = 0, both previous actions 0, "
                              "motor thrusts at hover",

@@ -204,6 +204,7 @@ def test_interface_json_describes_layout_and_actions(exported):
     groups = doc["observation"]["groups"]
     assert {g["name"]: (g["start"], g["stop"]) for g in groups} == OBS_LAYOUT
     assert [g["start"] for g in groups] == sorted(g["start"] for g in groups) and groups[-1]["stop"] == 73
+    assert {g["frame"] for g in groups} <= set(doc["observation"]["frames"])
     scale = {g["name"]: g["scale"] for g in groups}
     units = {g["name"]: g["units"] for g in groups}
     # The module's table, read by hand: metres /10, angles /pi, timers /300 and /1000 steps.
