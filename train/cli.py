@@ -13,6 +13,7 @@ from icarus_jax.config import PRESETS, ConfigError, TrainConfig, resolve_for_bac
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last good checkpoint is kept
 
 
 class _Parser(argparse.ArgumentParser):
@@ -45,9 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m icarus_jax.train",
                 description="Train the racing policy through the 3 -> 5 -> 10 gate curriculum.",
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--preset", default="default", help=f"one of {sorted(PRESETS)}")
+    p.add_argument("--preset", default=None, help=f"one of {sorted(PRESETS)} (default: default)")
     p.add_argument("--out", default=None, help="run directory (default: runs/<preset>-<time>)")
-    p.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a stopped run")
+    p.add_argument("--resume", metavar="RUN_DIR", default=None,
+                   help="continue a stopped run with its config.json; field flags that keep the "
+                        "training state's shapes (e.g. --total-steps) override it and are recorded")
     p.add_argument("--seeds", metavar="N", default=None,
                    help="train N seeds (seed, seed+1, ...) at once in one compiled program, each in "
                         "OUT/seed_<s>/, with a summary in OUT/sweep.json")
@@ -60,29 +63,45 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
-    if args.preset not in PRESETS:
-        raise ConfigError(f"preset={args.preset!r}: must be one of {sorted(PRESETS)}")
+def field_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """{field: value} of the config-field flags given on the command line."""
     overrides = {}
     for f in dataclasses.fields(TrainConfig):
         text = getattr(args, f"field_{f.name}")
         if text is not None:
             overrides[f.name] = _parse_value(f, text)
-    config = dataclasses.replace(PRESETS[args.preset], **overrides)
-    config = resolve_for_backend(config, args.preset, backend, set(overrides))
+    return overrides
+
+
+def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
+    preset = args.preset or "default"
+    if preset not in PRESETS:
+        raise ConfigError(f"preset={preset!r}: must be one of {sorted(PRESETS)}")
+    overrides = field_flags(args)
+    config = dataclasses.replace(PRESETS[preset], **overrides)
+    config = resolve_for_backend(config, preset, backend, set(overrides))
     return config.validate()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from icarus_jax.checkpoint import CheckpointError
+    from icarus_jax.progress import MetricsError
+    from icarus_jax.runfiles import DiskError, RunFileError
+    from icarus_jax.runlock import RunInUse
     from icarus_jax.train.loop import RunError, TrainingDiverged, train
     from icarus_jax.train.sweep import is_sweep, summary_table, train_sweep
+    overrides: dict[str, Any] = {}
     try:
+        if args.resume:
+            # The run's config.json is the config; no flag is dropped without a word.
+            for flag, given in (("--preset", args.preset), ("--out", args.out), ("--seeds", args.seeds)):
+                if given is not None:
+                    raise ConfigError(f"{flag} cannot be used with --resume: the run's config.json and "
+                                      "folder are used (field flags such as --total-steps override it)")
+            overrides = field_flags(args)
         n_seeds = None
         if args.seeds is not None:
-            if args.resume:
-                raise ConfigError("--seeds cannot be used with --resume: the sweep's seeds are in its sweep.json")
             if not args.seeds.isdigit() or not 1 <= int(args.seeds) <= 1024:
                 raise ConfigError(f"seeds={args.seeds!r}: must be an integer in [1, 1024]")
             n_seeds = int(args.seeds)
@@ -93,7 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             config = None
         else:
             config = config_from_args(args, backend)
-            run_dir = Path(args.out or f"runs/{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+            run_dir = Path(args.out or f"runs/{args.preset or 'default'}-{time.strftime('%Y%m%d-%H%M%S')}")
         print(f"icarus_jax: {'resuming ' + str(run_dir) if args.resume else 'run ' + str(run_dir)} on "
               f"{backend} ({jax.device_count()} device(s))", flush=True)
         if config is not None:
@@ -102,20 +121,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                   + (f" per seed, {n_seeds} seeds" if n_seeds else ""), flush=True)
         if n_seeds is not None or (args.resume and is_sweep(run_dir)):
             summary = train_sweep(config if config is not None else TrainConfig(), run_dir, n_seeds=n_seeds,
-                                  resume=bool(args.resume), show_progress=not args.no_progress)
+                                  resume=bool(args.resume), overrides=overrides,
+                                  show_progress=not args.no_progress)
             print(summary_table(summary))
             print(f"{summary['status']}: {len(summary['seeds'])} seeds in {summary['wall_s']:.0f} s "
                   f"({summary['env_steps_per_s']:,.0f} env steps/s over all seeds); summary in "
                   f"{run_dir / 'sweep.json'}")
             return 0
         results = train(config if config is not None else TrainConfig(), run_dir, resume=bool(args.resume),
-                        show_progress=not args.no_progress)
-    except (ConfigError, RunError, CheckpointError) as err:
+                        overrides=overrides, show_progress=not args.no_progress)
+    except (ConfigError, RunError, CheckpointError, RunFileError, MetricsError, RunInUse) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except TrainingDiverged as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_DIVERGED
+    except DiskError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_DISK
     status = results["status"]
     print(f"{status}: {results['env_steps']:,.0f} env steps in {results['wall_s']:.0f} s "
           f"({results['env_steps_per_s']:,.0f} steps/s), stage {results['curriculum_stage']}; "

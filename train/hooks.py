@@ -11,7 +11,7 @@ cadence are each such a callback (`standard_callbacks`); a user adds their own w
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from icarus_jax.checkpoint import TrainCheckpointer, save_policy
 from icarus_jax.config import TrainConfig, config_hash
 from icarus_jax.eval.grade import rank_key
 from icarus_jax.progress import MetricsLog, ProgressBar, TensorBoardLog
+from icarus_jax.runfiles import read_json, write_json
 
 
 class ChunkMetrics(dict):
@@ -41,10 +42,6 @@ class ChunkMetrics(dict):
 
 
 Callback = Callable[[float, ChunkMetrics, "dict | None"], None]
-
-
-class _Closable(Protocol):
-    def close(self) -> None: ...
 
 
 def chunk_metrics(metrics: dict[str, Any], *, iteration: int, env_steps: float, steps_per_iteration: int,
@@ -77,7 +74,10 @@ class WriteMetrics:
         self.log.flush()
 
     def close(self) -> None:
-        self.log.close()
+        try:
+            self.log.close()
+        except (OSError, ValueError):  # closed already, or a full disk fails the last flush too
+            pass
 
 
 class CheckpointCadence:
@@ -99,29 +99,25 @@ class KeepEvaluations:
     best so far by `rank_key`."""
 
     def __init__(self, run_dir: Path, config: TrainConfig):
-        import json
         self.run_dir, self.config = run_dir, config
         self.best_key, self.best_kpis, self.last = None, None, None
         best_file = run_dir / "best" / "eval.json"
         if best_file.is_file():
-            self.best_kpis = json.loads(best_file.read_text()).get("kpis")
+            self.best_kpis = read_json(best_file).get("kpis")
             self.best_key = rank_key(self.best_kpis) if self.best_kpis else None
 
     def __call__(self, env_steps, metrics: ChunkMetrics, eval_result) -> None:
-        import json
         if eval_result is None:
             return
         it = int(metrics["iteration"])
-        out = self.run_dir / "eval" / f"eval_{it:07d}.json"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(eval_result, indent=2, default=float))
+        write_json(self.run_dir / "eval" / f"eval_{it:07d}.json", eval_result)
         self.last = eval_result
         key = rank_key(eval_result["kpis"])
         if self.best_key is None or key < self.best_key:
             self.best_key, self.best_kpis = key, eval_result["kpis"]
             save_policy(self.run_dir / "best", metrics.state.params, self.config,
                         {"iteration": it, "env_steps": env_steps, "kpis": self.best_kpis})
-            (self.run_dir / "best" / "eval.json").write_text(json.dumps(eval_result, indent=2, default=float))
+            write_json(self.run_dir / "best" / "eval.json", eval_result)
 
 
 def eval_document(result: dict, config: TrainConfig, run_dir: Path, iteration: int, env_steps: float,
@@ -150,10 +146,13 @@ def standard_callbacks(config: TrainConfig, run_dir: Path, checkpointer: TrainCh
 
 
 def close_all(hooks: list) -> None:
-    """Close every callback that has a `close` (each once, in order)."""
-    seen: set[int] = set()
+    """Close every callback that has a `close`, each once however often this is called (a sweep
+    shares its progress line among the seeds; a failed run closes from its cleanup)."""
     for hook in hooks:
         close = getattr(hook, "close", None)
-        if close is not None and id(hook) not in seen:
-            seen.add(id(hook))
+        if close is not None and not getattr(hook, "_closed_by_loop", False):
+            try:
+                hook._closed_by_loop = True
+            except AttributeError:  # a callback that takes no attributes is closed every time
+                pass
             close()

@@ -5,7 +5,8 @@ time, and a clean stop on SIGINT/SIGTERM. `run_chunks` drives one run or a seed 
 
 from __future__ import annotations
 
-import json
+import contextlib
+import dataclasses
 import signal
 import time
 from pathlib import Path
@@ -14,17 +15,20 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer, save_policy
-from icarus_jax.config import TrainConfig, config_hash
+from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer, save_policy
+from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, ConfigError, TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.stages import STAGE_SETS
-from icarus_jax.progress import ProgressBar
+from icarus_jax.progress import ProgressBar, rewind_metrics
+from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
+from icarus_jax.runlock import RunLock
 from icarus_jax.train.evaluator import PeriodicEvaluator
 from icarus_jax.train.hooks import Callback, chunk_metrics, close_all, eval_document, standard_callbacks
 from icarus_jax.train.step import (
     TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
 
 RESULTS_VERSION = "1.0"
+OVERRIDE_HISTORY = "resume_overrides"  # config.json key: what each --resume changed, in order
 
 
 class TrainingDiverged(RuntimeError):
@@ -66,74 +70,163 @@ class _StopFlag:
 
 
 def default_evaluator(config: TrainConfig, n_seeds: int | None = None) -> PeriodicEvaluator:
-    """Track Alpha evaluation of a policy's parameters (all episodes in one compiled call; every
-    seed of a sweep in the same call with `n_seeds`)."""
+    """Track Alpha evaluation of a policy's parameters (all episodes in one compiled call, compiled
+    ahead of time; every seed of a sweep in the same call with `n_seeds`)."""
     return PeriodicEvaluator(config, n_seeds=n_seeds)
 
 
-def prepare_run_dir(config: TrainConfig, run_dir: Path, resume: bool) -> TrainConfig:
-    """The run's config: read from run_dir/config.json on resume, else validated and written."""
+# -- the run folder: config.json, resume overrides, the lock, disk errors -------------------------
+def resume_changes(config: TrainConfig, overrides: dict[str, Any]) -> dict[str, list]:
+    """{field: [old, new]} of the overrides that change the run's config; ConfigError naming the
+    first flag that a resume cannot honour (config.RESUME_FIXED says why)."""
+    changes: dict[str, list] = {}
+    for name, value in overrides.items():
+        old = getattr(config, name)
+        if value == old:
+            continue
+        if name not in RESUME_OVERRIDABLE:
+            why = RESUME_FIXED.get(name, "it is not one of the fields a resume may change")
+            raise ConfigError(f"--{name.replace('_', '-')} {value!r}: cannot change on --resume (the run has "
+                              f"{old!r}): {why}; start a new run with --out")
+        changes[name] = [old, value]
+    dataclasses.replace(config, **{k: new for k, (_, new) in changes.items()}).validate()
+    return changes
+
+
+def read_run_config(config_path: Path) -> tuple[TrainConfig, list]:
+    """A run's config.json: the config and its history of resume overrides."""
+    doc = read_json(config_path)
+    history = doc.pop(OVERRIDE_HISTORY, [])
+    try:
+        return TrainConfig.from_json(doc).validate(), history if isinstance(history, list) else []
+    except (ConfigError, TypeError) as err:
+        raise RunFileError(f"{config_path}: not a valid run config ({err})") from None
+
+
+def write_run_config(config_path: Path, config: TrainConfig, history: list) -> None:
+    write_json(config_path, {**config.to_json(), **({OVERRIDE_HISTORY: history} if history else {})})
+
+
+def guarded(run_dir: Path, log: Callable[[str], None], body: Callable[[contextlib.ExitStack, list], Any]) -> Any:
+    """`body(cleanup, checkpointers)` with the run locked for this process (runlock); a write that
+    fails for the disk's sake becomes one DiskError saying which checkpoints are kept."""
+    checkpointers: list[TrainCheckpointer] = []
+    try:
+        with RunLock(run_dir, log=log), contextlib.ExitStack() as cleanup:
+            return body(cleanup, checkpointers)
+    except OSError as err:
+        why = disk_error(err)
+        if why is None:
+            raise
+        kept = "; ".join(c.kept() for c in checkpointers) or "the run folder was not changed"
+        raise DiskError(f"writing {err.filename or run_dir} failed: {why}; {kept}") from None
+
+
+def open_run(config: TrainConfig, run_dir: Path, resume: bool, overrides: dict[str, Any],
+             log: Callable[[str], None]) -> tuple[TrainConfig, list, dict]:
+    """(config, override history, changes): read on resume (the overrides checked before any
+    work, so a refused flag costs nothing), else validated and written with an empty history."""
     config_path = run_dir / "config.json"
     if resume:
         if not config_path.is_file():
             raise RunError(f"--resume {run_dir}: no run there (config.json missing)")
-        return TrainConfig.from_json(json.loads(config_path.read_text())).validate()
+        config, history = read_run_config(config_path)
+        return config, history, resume_changes(config, overrides)
     if config_path.exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
     config.validate()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config_path.write_text(json.dumps(config.to_json(), indent=2))
-    return config
+    write_run_config(config_path, config, [])
+    _, note = rewind_metrics(run_dir, 0)  # a killed earlier start's lines, if any
+    if note:
+        log(note)
+    return config, [], {}
 
 
-def restore_or_fresh(checkpointer: TrainCheckpointer, template: TrainState, run_dir: Path,
-                     log: Callable[[str], None], iteration: int | None = None) -> TrainState:
-    """The newest checkpoint (or `iteration`) shaped like `template`, or `template` if none yet."""
+def resume_state(checkpointer: TrainCheckpointer, ts: TrainState, config: TrainConfig, run_dir: Path,
+                 history: list, changes: dict, overrides: dict, log: Callable[[str], None],
+                 iteration: int | None = None) -> tuple[TrainState, TrainConfig, float]:
+    """(state, config, wall offset) of a resumed run: its newest intact checkpoint (or
+    `iteration`), the overrides applied and recorded, metrics.jsonl rewound to the checkpoint."""
     try:
-        ts, it = checkpointer.restore(template, iteration)
-    except CheckpointError:
-        if checkpointer.latest() is not None:
-            raise
+        ts, it = checkpointer.restore(ts, iteration, set_aside_broken=True)
+    except NoCheckpoint:
+        it = 0
         log(f"no checkpoint in {run_dir} yet: starting from iteration 0")
-        return template
-    ts = unalias(ts)
-    log(f"resumed {run_dir} at iteration {it} ({int(ts.env_steps):,} env steps)")
-    return ts
+    else:
+        ts = unalias(ts)
+        log(f"resumed {run_dir} at iteration {it} ({int(ts.env_steps):,} env steps)")
+    if changes:
+        config = dataclasses.replace(config, **{k: new for k, (_, new) in changes.items()})
+        if config.total_steps < float(ts.env_steps):
+            raise ConfigError(f"--total-steps {config.total_steps}: the run has already done "
+                              f"{float(ts.env_steps):,.0f} env steps")
+        history.append({"at_iteration": int(it), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "changes": changes})
+        write_run_config(run_dir / "config.json", config, history)
+        checkpointer.keep = config.keep_checkpoints
+        log("resume overrides (recorded in config.json): "
+            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()))
+    same = sorted(set(overrides) - set(changes))
+    if same:
+        log(f"already the run's value: {', '.join(f'{k}={overrides[k]!r}' for k in same)}")
+    kept, note = rewind_metrics(run_dir, it)
+    if note:
+        log(note)
+    return ts, config, float(kept[-1].get("wall_s", 0.0)) if kept else 0.0
 
 
 def total_chunks(config: TrainConfig) -> int:
     return -(-config.num_iterations // config.iterations_per_chunk)  # whole chunks: one compiled shape
 
 
-def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, show_progress: bool = True,
-          evaluator: Callable[[Any], dict] | None = None, callbacks: list[Callback] | None = None,
-          log: Callable[[str], None] = print) -> dict:
+# -- one run ------------------------------------------------------------------------------------
+def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, overrides: dict | None = None,
+          show_progress: bool = True, evaluator: Callable[[Any], dict] | None = None,
+          callbacks: list[Callback] | None = None, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) training into `run_dir`; returns the results written to results.json.
 
     `callbacks`: extra `callback(env_steps, metrics, eval_result)` called after every compiled
-    chunk, after the run's own (see train/hooks.py)."""
+    chunk, after the run's own (train/hooks.py). The run is locked for this process (runlock).
+    On resume, `overrides` ({field: value}) change the fields a resume may change and are
+    recorded in config.json. A write that fails for the disk's sake raises DiskError, keeping the
+    last good checkpoint."""
     run_dir = Path(run_dir)
-    config = prepare_run_dir(config, run_dir, resume)
-    env = env_for(config)
-    checkpointer = TrainCheckpointer(run_dir, keep=config.keep_checkpoints)
-    ts = init_train_state(config, env)
+    if resume and not (run_dir / "config.json").is_file():
+        raise RunError(f"--resume {run_dir}: no run there (config.json missing)")
+    if overrides and not resume:
+        raise RunError("overrides apply to a resumed run only")
+
+    def body(cleanup, checkpointers):
+        return _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides or {},
+                             show_progress, evaluator, callbacks, log)
+
+    return guarded(run_dir, log, body)
+
+
+def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, show_progress, evaluator,
+                  callbacks, log) -> dict:
+    checkpointer = TrainCheckpointer(run_dir, keep=config.keep_checkpoints, log=log)
+    checkpointers.append(checkpointer)
+    config, history, changes = open_run(config, run_dir, resume, overrides, log)
+    checkpointer.keep = config.keep_checkpoints
+    ts = init_train_state(config, env_for(config))
+    wall_offset = 0.0
     if resume:
-        ts = restore_or_fresh(checkpointer, ts, run_dir, log)
+        ts, config, wall_offset = resume_state(checkpointer, ts, config, run_dir, history, changes,
+                                               overrides, log)
+    env = env_for(config)
     if evaluator is None and config.eval_every_chunks > 0:
         evaluator = default_evaluator(config)
     mesh = make_mesh(config.devices)
     ts = shard_train_state(ts, mesh)
     chunk = make_train_chunk(config, env, mesh=mesh, template=ts)
-    n_chunks = total_chunks(config)
-    bar = (ProgressBar(n_chunks * config.iterations_per_chunk * config.steps_per_iteration,
+    bar = (ProgressBar(total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration,
                        start_steps=int(ts.env_steps)) if show_progress else None)
     hooks, keeper = standard_callbacks(config, run_dir, checkpointer, bar)
     hooks += list(callbacks or [])
+    cleanup.callback(close_all, hooks)  # also when training fails: every callback closed once
     start_iteration = int(ts.iteration)
-    try:
-        ts, run = run_chunks(config, chunk, ts, evaluator, [hooks], [run_dir], sweep=False)
-    finally:
-        close_all(hooks)
+    ts, run = run_chunks(config, chunk, ts, evaluator, [hooks], [run_dir], sweep=False, wall_offset=wall_offset)
+    close_all(hooks)
     results = finish_run(config, run_dir, ts, run, start_iteration, keeper, log)
     if run["stopped_by"]:
         log(f"stopped by {run['stopped_by']} at iteration {int(ts.iteration)}; checkpoint saved in "
@@ -141,6 +234,7 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, sho
     return results
 
 
+# -- the loop, for one run or a sweep -------------------------------------------------------------
 class _HostCopy:
     """The sweep's state fetched to the host once per chunk, on first use, sliced per seed."""
 
@@ -154,8 +248,8 @@ class _HostCopy:
 
 
 def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_run: list[list],
-               run_dirs: list[Path], *, sweep: bool, seeds: list[int] | None = None
-               ) -> tuple[TrainState, dict]:
+               run_dirs: list[Path], *, sweep: bool, seeds: list[int] | None = None,
+               wall_offset: float = 0.0) -> tuple[TrainState, dict]:
     """Train chunk after chunk until the config's total, calling each run's callbacks after each
     (in a sweep, run k is seed k of the state's leading axis). Returns the state and what the
     results need (wall time, compile time, stop signal)."""
@@ -176,12 +270,12 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
                 compile_s = time.monotonic() - t0
                 if compile_ahead is not None:
                     evaluator.wait()  # no compile inside the loop after the first chunk
-            _check_health(metrics, chunks_done, chunk_len, run_dirs, sweep)
+            _check_health(metrics, chunks_done, chunk_len, hooks_per_run, run_dirs, sweep)
             ts = new_ts
             chunks_done += 1
             it_end = int(np.max(np.asarray(ts.iteration)))
             steps_end = float(np.max(np.asarray(ts.env_steps)))
-            wall = time.monotonic() - t_start
+            wall = wall_offset + time.monotonic() - t_start
             final = chunks_done == n_chunks
             evals = None
             if evaluator is not None and config.eval_every_chunks and (
@@ -191,7 +285,7 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
             host = _HostCopy(ts) if sweep else None
             for k, (hooks, run_dir) in enumerate(zip(hooks_per_run, run_dirs)):
                 run_metrics = jax.tree_util.tree_map(lambda x: x[k], metrics) if sweep else metrics
-                cfg = config if seeds is None else _with_seed(config, seeds[k])
+                cfg = config if seeds is None else dataclasses.replace(config, seed=int(seeds[k]))
                 doc = None if evals is None else eval_document(evals[k], cfg, run_dir, it_end, steps_end, wall)
                 cm = chunk_metrics(
                     run_metrics, iteration=it_end, env_steps=steps_end,
@@ -208,21 +302,17 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
                 "stopped_by": stopped_by}
 
 
-def _with_seed(config: TrainConfig, seed: int) -> TrainConfig:
-    import dataclasses
-    return dataclasses.replace(config, seed=int(seed))
-
-
-def _check_health(metrics: dict, chunks_done: int, chunk_len: int, run_dirs: list[Path], sweep: bool) -> None:
+def _check_health(metrics: dict, chunks_done: int, chunk_len: int, hooks_per_run: list[list],
+                  run_dirs: list[Path], sweep: bool) -> None:
     healthy = np.asarray(metrics["health/finite"]).reshape(len(run_dirs), -1)
     if np.all(healthy > 0):
         return
     k, i = np.unravel_index(int(np.argmin(healthy)), healthy.shape)
     bad = chunks_done * chunk_len + int(i) + 1
-    where = f" (seed run {run_dirs[k]})" if sweep else ""
-    raise TrainingDiverged(
-        f"non-finite loss or parameters in the chunk ending at iteration {bad}{where}; the last good "
-        f"checkpoint is kept in {run_dirs[k] / 'checkpoints'}")
+    kept = [h.checkpointer.kept() for h in hooks_per_run[k] if hasattr(h, "checkpointer")]
+    where = f" of {run_dirs[k]}" if sweep else ""
+    raise TrainingDiverged(f"non-finite loss or parameters in the chunk ending at iteration {bad}{where}; "
+                           + (kept[0] if kept else f"checkpoints are in {run_dirs[k] / 'checkpoints'}"))
 
 
 def finish_run(config: TrainConfig, run_dir: Path, ts: TrainState, run: dict, start_iteration: int,
@@ -241,7 +331,7 @@ def finish_run(config: TrainConfig, run_dir: Path, ts: TrainState, run: dict, st
         "demotions": int(ts.curriculum.demotions),
         "last_eval": keeper.last["kpis"] if keeper.last else None, "best_eval": keeper.best_kpis,
     }
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    write_json(run_dir / "results.json", results)
     try:
         from icarus_jax.train.curves import plot_learning_curve
         plot_learning_curve(run_dir)

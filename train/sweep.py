@@ -21,9 +21,11 @@ from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer
 from icarus_jax.config import ConfigError, TrainConfig, config_hash
 from icarus_jax.eval.grade import GRADE_LETTERS
 from icarus_jax.progress import SweepProgressBar
+from icarus_jax.runfiles import read_json, write_json
 from icarus_jax.train.hooks import Callback, close_all, standard_callbacks
 from icarus_jax.train.loop import (
-    RunError, default_evaluator, env_for, finish_run, prepare_run_dir, run_chunks, total_chunks)
+    RunError, default_evaluator, env_for, finish_run, guarded, open_run, resume_state, run_chunks,
+    total_chunks)
 from icarus_jax.train.step import init_sweep_state, make_train_chunk, stack_states, unalias
 
 SWEEP_FILE = "sweep.json"
@@ -39,74 +41,87 @@ def is_sweep(run_dir: str | Path) -> bool:
     return (Path(run_dir) / SWEEP_FILE).is_file()
 
 
-def _prepare(config: TrainConfig, run_dir: Path, n_seeds: int | None, resume: bool
-             ) -> tuple[TrainConfig, list[int]]:
-    sweep_file = run_dir / SWEEP_FILE
+def _write(run_dir: Path, doc: dict) -> None:
+    write_json(run_dir / SWEEP_FILE, doc)
+
+
+def _open_sweep(config: TrainConfig, run_dir: Path, n_seeds: int | None, resume: bool, overrides: dict,
+                log) -> tuple[list[int], list[tuple[TrainConfig, list, dict]]]:
+    """The seeds and, per seed, (config, override history, changes) as `open_run` gives them."""
     if resume:
-        if not sweep_file.is_file():
-            raise RunError(f"--resume {run_dir}: no seed sweep there ({SWEEP_FILE} missing)")
-        seeds = [int(s) for s in json.loads(sweep_file.read_text())["seeds"]]
-        configs = [prepare_run_dir(config, seed_dir(run_dir, s), True) for s in seeds]
-        base = dataclasses.replace(configs[0], seed=seeds[0])
-        for s, c in zip(seeds, configs):
+        seeds = [int(s) for s in read_json(run_dir / SWEEP_FILE)["seeds"]]
+        opened = [open_run(config, seed_dir(run_dir, s), True, overrides, log) for s in seeds]
+        base = dataclasses.replace(opened[0][0], seed=seeds[0])
+        for s, (c, _, _) in zip(seeds, opened):
             if c.seed != s or dataclasses.replace(c, seed=seeds[0]) != base:
                 raise RunError(f"{seed_dir(run_dir, s) / 'config.json'}: differs from the sweep's other "
                                "seeds in more than the seed")
-        return base, seeds
+        return seeds, opened
     if n_seeds is None or not 1 <= n_seeds <= 1024:
         raise ConfigError(f"seeds={n_seeds!r}: must be in [1, 1024]")
-    if sweep_file.exists() or (run_dir / "config.json").exists():
+    if (run_dir / SWEEP_FILE).exists() or (run_dir / "config.json").exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
     config.validate()
     if config.devices != "1":
         raise ConfigError(f"devices={config.devices!r}: a seed sweep runs on one device")
     seeds = [config.seed + k for k in range(n_seeds)]
-    for s in seeds:
-        prepare_run_dir(dataclasses.replace(config, seed=s), seed_dir(run_dir, s), False)
+    opened = [open_run(dataclasses.replace(config, seed=s), seed_dir(run_dir, s), False, {}, log) for s in seeds]
     _write(run_dir, {"version": SWEEP_VERSION, "seeds": seeds, "status": "running",
                      "config_hash": config_hash(config)})
-    return config, seeds
+    return seeds, opened
 
 
-def _write(run_dir: Path, doc: dict) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / SWEEP_FILE).write_text(json.dumps(doc, indent=2, default=float))
-
-
-def _restore(ts, checkpointers: list[TrainCheckpointer], run_dir: Path, log):
-    """Every seed's checkpoint of the newest iteration all seeds have, stacked; or `ts` if none."""
+def _resume(ts, seeds, opened, checkpointers, dirs, overrides, log):
+    """Every seed's checkpoint of the newest iteration all seeds have, stacked (or the fresh
+    state if none has one), with the overrides applied; (state, config, wall offset)."""
     latest = [c.latest() for c in checkpointers]
-    if all(it is None for it in latest):
-        log(f"no checkpoint in {run_dir} yet: starting from iteration 0")
-        return ts
-    if any(it is None for it in latest):
-        raise CheckpointError(f"{run_dir}: some seeds have checkpoints and others none ({latest})")
-    it = min(latest)
+    if any(it is None for it in latest) and not all(it is None for it in latest):
+        raise CheckpointError(f"{dirs[0].parent}: some seeds have checkpoints and others none ({latest})")
+    common = None if latest[0] is None else min(latest)
     host = jax.device_get(ts)
-    parts = [c.restore(jax.tree_util.tree_map(lambda x: x[k], host), it)[0] for k, c in enumerate(checkpointers)]
-    ts = unalias(stack_states(parts))
-    log(f"resumed the sweep {run_dir} at iteration {it} ({float(ts.env_steps[0]):,.0f} env steps per seed)")
-    return ts
+    parts, configs, walls = [], [], []
+    for k, (ckpt, d, (config, history, changes)) in enumerate(zip(checkpointers, dirs, opened)):
+        part, config, wall = resume_state(ckpt, jax.tree_util.tree_map(lambda x: x[k], host), config, d,
+                                          history, changes, overrides, log, iteration=common)
+        parts.append(part)
+        configs.append(config)
+        walls.append(wall)
+    return unalias(stack_states(parts)), dataclasses.replace(configs[0], seed=seeds[0]), max(walls)
 
 
 def train_sweep(config: TrainConfig, run_dir: str | Path, *, n_seeds: int | None = None, resume: bool = False,
-                show_progress: bool = True, evaluator: Callable[[Any], list] | None = None,
-                callbacks: list[Callback] | None = None, log: Callable[[str], None] = print) -> dict:
+                overrides: dict | None = None, show_progress: bool = True,
+                evaluator: Callable[[Any], list] | None = None, callbacks: list[Callback] | None = None,
+                log: Callable[[str], None] = print) -> dict:
     """Train seeds config.seed, ..., config.seed + n_seeds - 1 at once into run_dir/seed_<s>/
-    (or resume the sweep in run_dir); returns the summary written to run_dir/sweep.json.
+    (or resume the sweep in run_dir, `overrides` applied to every seed as `train` does); returns
+    the summary written to run_dir/sweep.json (`summary_table(summary)` prints it).
 
     Each callback is called once per seed per chunk; metrics["seed"] says which. A user
-    `evaluator` takes the stacked parameters and returns one results document per seed.
-    `summary_table(summary)` prints the summary."""
+    `evaluator` takes the stacked parameters and returns one results document per seed."""
     run_dir = Path(run_dir)
-    config, seeds = _prepare(config, run_dir, n_seeds, resume)
-    env = env_for(config)
+    if resume and not is_sweep(run_dir):
+        raise RunError(f"--resume {run_dir}: no seed sweep there ({SWEEP_FILE} missing)")
+
+    def body(cleanup, checkpointers):
+        return _sweep_locked(config, run_dir, cleanup, checkpointers, n_seeds, resume, overrides or {},
+                             show_progress, evaluator, callbacks, log)
+
+    return guarded(run_dir, log, body)
+
+
+def _sweep_locked(config, run_dir, cleanup, checkpointers, n_seeds, resume, overrides, show_progress,
+                  evaluator, callbacks, log) -> dict:
+    seeds, opened = _open_sweep(config, run_dir, n_seeds, resume, overrides, log)
+    config = dataclasses.replace(opened[0][0], seed=seeds[0])
     dirs = [seed_dir(run_dir, s) for s in seeds]
-    configs = [dataclasses.replace(config, seed=s) for s in seeds]
-    checkpointers = [TrainCheckpointer(d, keep=config.keep_checkpoints) for d in dirs]
-    ts = init_sweep_state(config, env, seeds)
+    checkpointers += [TrainCheckpointer(d, keep=config.keep_checkpoints, log=log) for d in dirs]
+    ts = init_sweep_state(config, env_for(config), seeds)
+    wall_offset = 0.0
     if resume:
-        ts = _restore(ts, checkpointers, run_dir, log)
+        ts, config, wall_offset = _resume(ts, seeds, opened, checkpointers, dirs, overrides, log)
+    env = env_for(config)
+    configs = [dataclasses.replace(config, seed=s) for s in seeds]
     if evaluator is None and config.eval_every_chunks > 0:
         evaluator = default_evaluator(config, n_seeds=len(seeds))
     chunk = make_train_chunk(config, env, sweep=True)
@@ -119,24 +134,22 @@ def train_sweep(config: TrainConfig, run_dir: str | Path, *, n_seeds: int | None
         hooks, keeper = standard_callbacks(c, d, ckpt, bar)
         hooks_per_run.append(hooks + list(callbacks or []))
         keepers.append(keeper)
-    try:
-        ts, run = run_chunks(config, chunk, ts, evaluator, hooks_per_run, dirs, sweep=True, seeds=seeds)
-    finally:
-        close_all([h for hooks in hooks_per_run for h in hooks])
-    if bar is not None:
-        bar.close()
+    every_hook = [h for hooks in hooks_per_run for h in hooks]
+    cleanup.callback(close_all, every_hook)
+    ts, run = run_chunks(config, chunk, ts, evaluator, hooks_per_run, dirs, sweep=True, seeds=seeds,
+                         wall_offset=wall_offset)
+    close_all(every_hook)
     host = jax.device_get(ts)
     results = [finish_run(c, d, jax.tree_util.tree_map(lambda x: x[k], host), run, start_iteration, keeper, log)
                for k, (c, d, keeper) in enumerate(zip(configs, dirs, keepers))]
     summary = sweep_summary(run_dir, seeds)
+    done_steps = sum(r["env_steps"] for r in results) - len(seeds) * start_iteration * config.steps_per_iteration
     summary.update({"version": SWEEP_VERSION, "seeds": seeds, "config_hash": config_hash(config),
                     "status": "interrupted" if run["stopped_by"] else "finished",
                     "stopped_by": run["stopped_by"], "wall_s": run["wall_s"],
                     "compile_and_first_chunk_s": run["compile_and_first_chunk_s"],
                     "chunk_compiles": chunk._cache_size(),
-                    "env_steps_per_s": sum(r["env_steps"] for r in results)
-                    - len(seeds) * start_iteration * config.steps_per_iteration})
-    summary["env_steps_per_s"] /= max(run["wall_s"], 1e-9)
+                    "env_steps_per_s": done_steps / max(run["wall_s"], 1e-9)})
     _write(run_dir, summary)
     if run["stopped_by"]:
         log(f"stopped by {run['stopped_by']}; checkpoints saved in each {run_dir}/seed_<s>/checkpoints. "
