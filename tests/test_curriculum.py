@@ -401,6 +401,9 @@ def test_stage_mix_draws_earlier_stages_for_a_fraction_of_the_pool(env):
             earlier = drawn < stage
             assert abs(earlier.mean() - 0.25) < 4 * np.sqrt(0.25 * 0.75 / n), earlier.mean()
             assert 0.3 < np.mean(drawn[earlier] == 0) < 0.7
-        # The other starts are exactly those of a pool without mixing.
+        # The other starts are those of a pool without mixing (the same keys; float32 rounding
+        # apart, as the stage becomes a per-start array).
         keep = drawn == stage
-        np.testing.assert_array_equal(np.asarray(pool.starts.obs)[keep], np.asarray(plain.starts.obs)[keep])
+        np.testing.assert_allclose(np.asarray(pool.starts.race.course.pos)[keep],
+                                   np.asarray(plain.starts.race.course.pos)[keep], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(pool.starts.obs)[keep], np.asarray(plain.starts.obs)[keep], atol=1e-6)

@@ -1,5 +1,6 @@
-"""Seed sweeps: seed k of a vmapped sweep trains as a single run with seed k, the sweep compiles
-once, writes a run folder per seed and a summary, resumes exactly; and the loop's callbacks."""
+"""Seed sweeps: seed k of a vmapped sweep trains as a single run with seed k (to float32 rounding),
+the sweep compiles once, writes a run folder per seed and a summary, resumes exactly; and the
+loop's callbacks."""
 
 from __future__ import annotations
 
@@ -71,18 +72,26 @@ def runs(tmp_path_factory):
 
 
 def test_sweep_seed_trains_as_the_single_run_of_that_seed(runs):
+    """Within float32 rounding, not bit for bit: vmap adds the seed axis to every op, and XLA's CPU
+    backend then fuses and vectorizes the MJX physics differently (the first differences, of one
+    ulp, are in the mass-matrix factorization), which the training carries on. Every integer of
+    the state (iteration, curriculum, episode bookkeeping) is identical."""
     root = runs["root"]
     for seed in SEEDS:
         cfg = dataclasses.replace(CFG, seed=seed)
         swept, it_s = _checkpoint(seed_dir(root / "sweep", seed), cfg)
         single, it_1 = _checkpoint(root / f"single_{seed}", cfg)
         assert it_s == it_1 == 4
-        # Bit for bit on the CPU: the whole state, parameters, optimizer, envs and curriculum.
         for a, b in zip(_leaves(swept), _leaves(single)):
-            np.testing.assert_array_equal(a, b)
+            if a.dtype.kind in "iub":
+                np.testing.assert_array_equal(a, b)
+            elif a.size:
+                assert np.max(np.abs(a - b)) <= 1e-4 * max(float(np.max(np.abs(b))), 1.0)
+        for a, b in zip(_leaves(swept.params), _leaves(single.params)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
     a, b = (_leaves(_checkpoint(seed_dir(root / "sweep", s), dataclasses.replace(CFG, seed=s))[0].params)
             for s in SEEDS)
-    assert any(not np.array_equal(x, y) for x, y in zip(a, b))  # the seeds did differ
+    assert any(not np.allclose(x, y, atol=1e-3) for x, y in zip(a, b))  # the seeds did differ
 
 
 def test_sweep_compiles_once_and_writes_a_run_folder_per_seed(runs):
@@ -130,7 +139,7 @@ def test_callbacks_get_each_chunk_once_per_seed(runs):
         assert json.loads(path.read_text())["kpis"] == json.loads(json.dumps(doc["kpis"]))
     records = [json.loads(line) for line in (seed_dir(runs["root"] / "sweep", 4) / "metrics.jsonl").read_text().splitlines()]
     assert sweep_calls[3][1]["loss/total"] == records[-1]["loss/total"]
-    assert single_calls[1][1]["loss/total"] == sweep_calls[2][1]["loss/total"]  # seed 3 = single seed 3
+    assert single_calls[1][1]["loss/total"] == pytest.approx(sweep_calls[2][1]["loss/total"], rel=1e-4)
 
 
 def test_sweep_evaluation_scores_each_seed_as_the_harness_does(runs):
