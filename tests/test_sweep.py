@@ -130,7 +130,7 @@ def test_callbacks_get_each_chunk_once_per_seed(runs):
     assert [(c[1]["iteration"], c[3], c[4]) for c in single_calls] == [(2, 2, False), (4, 2, True)]
     assert [c[0] for c in single_calls] == [2 * CFG.steps_per_iteration, 4 * CFG.steps_per_iteration]
     assert all(c[2] is None for c in single_calls)  # no evaluation in these runs
-    assert all(isinstance(v, float) for v in single_calls[0][1].values())
+    assert all(type(v) in (int, float) for v in single_calls[0][1].values())  # plain numbers, no arrays
     # The sweep: per chunk, once per seed, in seed order; each seed's values are its own, and its
     # evaluation document is the one written to its eval/.
     assert [(c[1]["seed"], c[1]["iteration"]) for c in sweep_calls] == [(3, 2), (4, 2), (3, 4), (4, 4)]

@@ -145,9 +145,9 @@ def test_compiles_once_across_iterations_promotions_and_demotions(tiny_chunk):
     ts, m = chunk(ts)
     # Long in stage 1 with a full window of failures: the next update demotes to stage 0.
     cur = ts.curriculum
-    big = jnp.asarray(10**6, jnp.int32)
-    ts = ts.replace(curriculum=cur.replace(window=jnp.zeros_like(cur.window), window_count=big,
-                                           episodes_in_stage=big))
+    ts = ts.replace(curriculum=cur.replace(window=jnp.zeros_like(cur.window),  # two buffers: both donated
+                                           window_count=jnp.asarray(10**6, jnp.int32),
+                                           episodes_in_stage=jnp.asarray(10**6, jnp.int32)))
     ts, m = chunk(ts)
     assert int(ts.curriculum.stage) == 0 and int(ts.curriculum.demotions) == 1
     assert np.asarray(m["curriculum/demotions"]).tolist() == [1.0, 1.0]
