@@ -93,7 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
-    from icarus_jax.checkpoint import _atomic_write, pretrained_path
+    from icarus_jax.checkpoint import pretrained_path
+    from icarus_jax.runfiles import atomic_write
     from icarus_jax.export import c_code, interface, weights
 
     source = str(pretrained_path()) if args.pretrained else args.target
@@ -113,7 +114,7 @@ def _run(args: argparse.Namespace) -> int:
 
     def write(path: Path, data: bytes) -> None:
         try:
-            _atomic_write(path, data)
+            atomic_write(path, data)
         except OSError as err:
             raise CliError(f"cannot write {path}: {err.strerror or err}") from err
         written.append(path)

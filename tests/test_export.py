@@ -22,9 +22,9 @@ import pytest
 
 from icarus_jax.checkpoint import pretrained_path
 from icarus_jax.envs.drone import DroneParams
-from icarus_jax.envs.env import set_curriculum
 from icarus_jax.envs.observation import OBS_LAYOUT
 from icarus_jax.envs.stages import DEFAULT_STAGES
+from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper
 from icarus_jax.export import cli, interface, weights
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,11 +45,15 @@ def flights(env, policy):
     after the step (after any auto-reset) with the observation the env built from that state."""
     policy_fn, params, _ = policy
     act = jax.vmap(policy_fn, in_axes=(None, 0))
-    step = jax.vmap(env.step)
+    batch = AutoResetWrapper(env, pool_size=N_ENVS)
+    step = batch.step
 
     @jax.jit
     def fly(params, keys, stages):
-        state = set_curriculum(jax.vmap(env.reset)(keys, stages), stages, SPEED_PROGRESS)
+        # Episodes of stages 0, 1, 2 side by side; finished ones restart from a stage-2 pool.
+        pooled = batch.refresh(batch.reset(keys, 0, SPEED_PROGRESS), 2, SPEED_PROGRESS)
+        mixed = jax.vmap(env.reset, in_axes=(0, 0, None))(keys, stages, SPEED_PROGRESS)
+        state = mixed.replace(info={**mixed.info, "final_obs": mixed.obs, POOL_KEY: pooled.info[POOL_KEY]})
 
         def body(s, _):
             seen, before = s.obs, s.info["race"]
