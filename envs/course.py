@@ -139,18 +139,105 @@ def vector_to_gate_frame(vec: jax.Array, gate_yaw: jax.Array) -> jax.Array:
     return jnp.stack([c * vec[0] + s * vec[1], -s * vec[0] + c * vec[1], vec[2]])
 
 
+def below_floor(z_m, radius_m: float):
+    """True where a body of radius `radius_m` centred at height `z_m` reaches the floor's clearance.
+
+    Works on jax and NumPy arrays alike (the harness names crash causes with it on the host).
+    """
+    return z_m - radius_m < FLOOR_CLEARANCE_M
+
+
+def _frame_bars(gate_size: jax.Array) -> list[tuple[tuple, tuple]]:
+    """A gate's four bars in its frame: (centre, half extents) per bar, each an (x, y, z) tuple.
+
+    Top and bottom bars span the full outer width, the side bars the aperture's height between
+    them (the render model's boxes): together exactly the ring |x| <= depth / 2,
+    half <= max(|y|, |z|) <= half + width.
+    """
+    half, w, hd = gate_size / 2.0, GATE_FRAME_WIDTH_M, GATE_DEPTH_M / 2.0
+    off = half + w / 2.0
+    across = (hd, half + w, w / 2.0)  # top and bottom
+    upright = (hd, w / 2.0, half)  # left and right
+    return [((0.0, 0.0, off), across), ((0.0, 0.0, -off), across),
+            ((0.0, off, 0.0), upright), ((0.0, -off, 0.0), upright)]
+
+
+def _segment_box_distance_sq(a: tuple, b: tuple, e: tuple) -> jax.Array:
+    """Exact min over t in [0, 1] of the squared distance from a + t b to the box |u_i| <= e_i.
+
+    a, b, e: (x, y, z) tuples of arrays in the box's frame. g(t) = sum_i max(|a_i + t b_i| - e_i, 0)^2
+    is convex and C1, so g' is continuous, non-decreasing and piecewise linear, with kinks only
+    where a coordinate enters or leaves its slab, t = (+-e_i - a_i) / b_i. Evaluated at those six
+    kinks and at 0 and 1, g' brackets its root between two candidates with no kink in between,
+    where it is linear: one interpolation gives the exact minimiser. No iteration, no sort, any
+    speed. Written element-wise (tuples, unrolled loops, no reductions over tiny axes), which
+    XLA fuses into one loop on CPU and GPU alike.
+    """
+    def slope(t):  # g'(t) / 2; max(|u| - e, 0) sign(u) = max(u - e, 0) + min(u + e, 0)
+        total = 0.0
+        for ai, bi, ei in zip(a, b, e):
+            u = ai + t * bi
+            total = total + (jnp.maximum(u - ei, 0.0) + jnp.minimum(u + ei, 0.0)) * bi
+        return total
+
+    s0, s1 = slope(0.0), slope(1.0)
+    t_lo, s_lo, t_hi, s_hi = 0.0, s0, 1.0, s1  # the bracket, narrowed by every kink inside it
+    for ai, bi, ei in zip(a, b, e):
+        moving = bi != 0.0
+        safe_b = jnp.where(moving, bi, 1.0)
+        for edge in (ei, -ei):
+            t = jnp.where(moving, jnp.clip((edge - ai) / safe_b, 0.0, 1.0), 0.0)
+            s = slope(t)
+            lower = (s <= 0.0) & (t >= t_lo)
+            upper = (s >= 0.0) & (t <= t_hi)
+            t_lo, s_lo = jnp.where(lower, t, t_lo), jnp.where(lower, s, s_lo)
+            t_hi, s_hi = jnp.where(upper, t, t_hi), jnp.where(upper, s, s_hi)
+    gap = s_hi - s_lo
+    root = t_lo + (t_hi - t_lo) * jnp.where(gap > 0.0, -s_lo / jnp.where(gap > 0.0, gap, 1.0), 0.0)
+    # g' >= 0 at the start: the minimum is there; g' <= 0 at the end: there.
+    t = jnp.where(s0 >= 0.0, 0.0, jnp.where(s1 <= 0.0, 1.0, jnp.clip(root, 0.0, 1.0)))
+    total = 0.0
+    for ai, bi, ei in zip(a, b, e):
+        total = total + jnp.maximum(jnp.abs(ai + t * bi) - ei, 0.0) ** 2
+    return total
+
+
+def segment_frame_distance(p0: jax.Array, p1: jax.Array, gate_pos: jax.Array, gate_yaw: jax.Array,
+                           gate_size: jax.Array) -> jax.Array:
+    """Closest approach (m) of the segment p0 -> p1 to the solid gate frame (its four bars).
+
+    Exact at any speed: a sphere swept along the segment touches the frame if and only if this is
+    at most its radius.
+    """
+    l0 = to_gate_frame(p0, gate_pos, gate_yaw)
+    l1 = to_gate_frame(p1, gate_pos, gate_yaw)
+    step = tuple(l1[i] - l0[i] for i in range(3))
+    d2 = None
+    for centre, extent in _frame_bars(gate_size):
+        bar = _segment_box_distance_sq(tuple(l0[i] - centre[i] for i in range(3)), step, extent)
+        d2 = bar if d2 is None else jnp.minimum(d2, bar)
+    return jnp.sqrt(d2)
+
+
+def frame_distance(point: jax.Array, gate_pos: jax.Array, gate_yaw: jax.Array,
+                   gate_size: jax.Array) -> jax.Array:
+    """Distance (m) from a point to the solid gate frame (a square ring of bars), 0 inside it."""
+    return segment_frame_distance(point, point, gate_pos, gate_yaw, gate_size)
+
+
 @struct.dataclass
 class Crossing:
     """What one straight segment p0 -> p1 did at one gate."""
 
     passed: jax.Array  # () bool: crossed the plane forward, inside the aperture less the radius
-    frame_hit: jax.Array  # () bool: crossed the plane (either way) on the frame
+    frame_hit: jax.Array  # () bool: the sphere swept along the segment touched the frame
     wrong_way: jax.Array  # () bool: crossed the plane backwards through the aperture
 
 
 def gate_crossing(p0: jax.Array, p1: jax.Array, gate_pos: jax.Array, gate_yaw: jax.Array,
                   gate_size: jax.Array, radius_m: float) -> Crossing:
-    """Classify a segment against one gate, interpolating the plane-crossing point."""
+    """Classify a segment against one gate: passage at the interpolated plane crossing; frame
+    contact of the sphere of radius `radius_m` swept along the whole segment."""
     l0 = to_gate_frame(p0, gate_pos, gate_yaw)
     l1 = to_gate_frame(p1, gate_pos, gate_yaw)
     forward = (l0[0] < 0.0) & (l1[0] >= 0.0)
@@ -158,28 +245,10 @@ def gate_crossing(p0: jax.Array, p1: jax.Array, gate_pos: jax.Array, gate_yaw: j
     denom = jnp.where(l1[0] == l0[0], 1.0, l1[0] - l0[0])
     t = jnp.clip(-l0[0] / denom, 0.0, 1.0)
     hit = l0 + t * (l1 - l0)
-    half = gate_size / 2.0
     reach = jnp.maximum(jnp.abs(hit[1]), jnp.abs(hit[2]))  # square aperture: Chebyshev norm
-    inside = reach <= half - radius_m
-    on_frame = (~inside) & (reach <= half + GATE_FRAME_WIDTH_M + radius_m)
-    crossed = forward | backward
-    return Crossing(passed=forward & inside, frame_hit=crossed & on_frame, wrong_way=backward & inside)
-
-
-def frame_distance(point: jax.Array, gate_pos: jax.Array, gate_yaw: jax.Array,
-                   gate_size: jax.Array) -> jax.Array:
-    """Distance (m) from a point to the solid gate frame (a square ring of bars), 0 inside it."""
-    local = to_gate_frame(point, gate_pos, gate_yaw)
-    half = gate_size / 2.0
-    outer = half + GATE_FRAME_WIDTH_M
-    ay, az = jnp.abs(local[1]), jnp.abs(local[2])
-    reach = jnp.maximum(ay, az)
-    # in the y-z plane: inside the hole -> distance to the inner edge; beyond -> to the outer square.
-    d_hole = jnp.maximum(half - reach, 0.0)
-    d_out = jnp.sqrt(jnp.maximum(ay - outer, 0.0) ** 2 + jnp.maximum(az - outer, 0.0) ** 2)
-    d_yz = jnp.where(reach < half, d_hole, d_out)
-    d_x = jnp.maximum(jnp.abs(local[0]) - GATE_DEPTH_M / 2.0, 0.0)
-    return jnp.sqrt(d_x**2 + d_yz**2)
+    inside = reach <= gate_size / 2.0 - radius_m
+    touched = segment_frame_distance(p0, p1, gate_pos, gate_yaw, gate_size) <= radius_m
+    return Crossing(passed=forward & inside, frame_hit=touched, wrong_way=backward & inside)
 
 
 @struct.dataclass
@@ -194,15 +263,21 @@ class GateEvents:
 
 def course_events(course: Course, next_gate: jax.Array, p0: jax.Array, p1: jax.Array,
                   radius_m: float) -> GateEvents:
-    """Gate passage (in order only) and crashes for the segment p0 -> p1 of one control step."""
+    """Gate passage (in order only) and crashes for the segment p0 -> p1 of one control step.
+
+    The drone is a sphere of `radius_m` swept along the straight segment between two control
+    steps' positions: frame hits are exact for that swept sphere at any speed. (The physics path
+    inside one 20 ms step leaves its chord by at most a dt^2 / 8: 2.5 mm at 5 g, full thrust
+    pointing down plus gravity.) The floor is hit when the sphere reaches FLOOR_CLEARANCE_M.
+    """
     crossings = jax.vmap(gate_crossing, in_axes=(None, None, 0, 0, 0, None))(
         p0, p1, course.pos, course.yaw, course.size, radius_m)
-    dist = jax.vmap(frame_distance, in_axes=(None, 0, 0, 0))(p1, course.pos, course.yaw, course.size)
     active = course.mask
     is_next = jnp.arange(MAX_GATES) == next_gate
     passed_next = jnp.any(crossings.passed & is_next & active)
-    crashed_frame = jnp.any(active & (crossings.frame_hit | (dist < radius_m)))
-    crashed_floor = p1[2] < FLOOR_CLEARANCE_M
+    crashed_frame = jnp.any(active & crossings.frame_hit)
+    # The segment's height is linear, so its lowest point is an end; p0 was checked last step.
+    crashed_floor = below_floor(p1[2], radius_m)
     out = jnp.any(p1 < course.bounds_lo) | jnp.any(p1 > course.bounds_hi)
     return GateEvents(passed_next=passed_next, crashed_frame=crashed_frame,
                       crashed_floor=crashed_floor, out_of_bounds=out)

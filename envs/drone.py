@@ -45,7 +45,7 @@ class DroneParams:
     yaw_torque_per_thrust_m: float = 0.016  # rotor reaction torque = this * thrust
     drag_linear_nspm: float = 0.05  # N per (m/s) of air-relative speed, per axis
     drag_quadratic_ns2pm2: float = 0.01  # N per (m/s)^2, along the air-relative velocity
-    radius_m: float = 0.12  # collision sphere used by the geometric gate and frame checks
+    radius_m: float = 0.18  # collision sphere (gates, floor): rotor-tip reach, arm 0.12 + build_mjcf's 0.06 m props
     # control
     physics_dt_s: float = 0.005  # 200 Hz physics and inner rate loop
     substeps: int = 4  # physics steps per control step: 50 Hz control

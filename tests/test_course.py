@@ -12,15 +12,18 @@ import math
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from icarus_jax.envs.course import (
-    build_gates, course_events, frame_distance, gate_crossing, track_alpha)
-from icarus_jax.envs.drone import GATE_DEPTH_M, GATE_FRAME_WIDTH_M, MAX_GATES
+    Course, build_gates, course_events, frame_distance, gate_crossing, segment_frame_distance, track_alpha)
+from icarus_jax.envs.drone import (
+    FLOOR_CLEARANCE_M, GATE_DEPTH_M, GATE_FRAME_WIDTH_M, MAX_GATES, DroneParams, mj_model)
 from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig, stack_stages
 
-RADIUS_M = 0.12  # the drone's collision radius used below
+RADIUS_M = DroneParams().radius_m  # the drone's collision radius used below
+CONTROL_DT_S = DroneParams().control_dt_s
 GATE_SIZE_M = 1.0
 HALF = GATE_SIZE_M / 2
 YAWS = (0.0, 0.7, math.pi / 2, -2.5)
@@ -66,8 +69,9 @@ def test_line_through_centre_passes(crossing, yaw):
 
 @pytest.mark.parametrize("yaw", YAWS)
 def test_crossing_point_is_interpolated_between_the_endpoints(crossing, yaw):
-    # Both endpoints lie far outside the aperture sideways; the line crosses the plane at the centre.
-    assert _cross(crossing, (-0.2, -2.0, 1.0), (0.2, 2.0, -1.0), yaw) == (True, False, False)
+    # Both endpoints lie far outside the aperture sideways; the line crosses the plane at the centre
+    # (and is 0.29 m in front of / behind the frame where it passes the bars' outer edges).
+    assert _cross(crossing, (-1.0, -2.0, 1.0), (1.0, 2.0, -1.0), yaw) == (True, False, False)
     # ... and the mirror case: endpoints centred-ish, crossing point on the far side of the frame.
     assert _cross(crossing, (-0.1, 0.0, 0.0), (0.3, 4 * (HALF + 0.04), 0.0), yaw) == (False, True, False)
 
@@ -124,6 +128,207 @@ def test_frame_distance_hand_values(fdist, yaw):
         d = fdist(jnp.asarray(world(local, yaw)), jnp.asarray(CENTRE), jnp.asarray(yaw),
                   jnp.asarray(GATE_SIZE_M))
         assert float(d) == pytest.approx(expected, abs=1e-5), local
+
+
+# -- the swept body: no tunnelling, the real extent -------------------------------------------
+
+SPEEDS_MPS = (5.0, 10.0, 20.0, 30.0, 40.0, 50.0)
+PHASES = (0.0, 0.21, 0.5, 0.83)  # where in a control step the flight starts
+OUTER = HALF + GATE_FRAME_WIDTH_M  # outer half-side of the 1.0 m gate's frame: 0.58
+HALF_DEPTH = GATE_DEPTH_M / 2
+# The flights' path parameter s, m; the start is no multiple of a step, so that no sample lands
+# exactly in a gate's plane or on a contact threshold.
+SWEEP_FROM_M, SWEEP_TO_M = -2.213, 2.2
+
+
+def _one_gate_courses(yaws) -> Course:
+    """A batch of courses (NumPy leaves) of one 1.0 m gate at CENTRE facing each of `yaws`, other
+    slots parked, bounds far away."""
+    n = len(yaws)
+    pos = np.zeros((n, MAX_GATES, 3), np.float32)
+    pos[:, :, 2] = -10.0
+    pos[:, 0] = CENTRE
+    yaw = np.zeros((n, MAX_GATES), np.float32)
+    yaw[:, 0] = yaws
+    return Course(pos=pos, yaw=yaw, size=np.full((n, MAX_GATES), GATE_SIZE_M, np.float32),
+                  n_gates=np.ones(n, np.int32), start_pos=np.zeros((n, 3), np.float32),
+                  start_yaw=np.zeros(n, np.float32), bounds_lo=np.full((n, 3), -1e3, np.float32),
+                  bounds_hi=np.full((n, 3), 1e3, np.float32))
+
+
+FLIGHT_BATCH = 288  # flights per compiled call, of FLIGHT_POINTS samples each: one compile
+FLIGHT_POINTS = int(math.ceil((SWEEP_TO_M - SWEEP_FROM_M) / (min(SPEEDS_MPS) * CONTROL_DT_S))) + 2
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    """courses (F,), points (F, S + 1, 3) -> per-segment passed, frame hit, floor (F, S), numpy.
+
+    Runs batches of FLIGHT_BATCH flights (the last one padded): one compile for all tests."""
+    def flight(course, points):
+        ev = jax.vmap(lambda p0, p1: course_events(course, jnp.int32(0), p0, p1, RADIUS_M))(
+            points[:-1], points[1:])
+        return ev.passed_next, ev.crashed_frame, ev.crashed_floor
+
+    compiled = jax.jit(jax.vmap(flight))
+
+    def run(courses, points):
+        n = points.shape[0]
+        pad = -n % FLIGHT_BATCH
+        grow = lambda x: np.concatenate([x, np.repeat(x[:1], pad, 0)])  # noqa: E731  (host side)
+        courses, points = jax.tree_util.tree_map(grow, courses), grow(points)
+        outs = [compiled(jax.tree_util.tree_map(lambda x: x[i:i + FLIGHT_BATCH], courses),
+                         points[i:i + FLIGHT_BATCH]) for i in range(0, n + pad, FLIGHT_BATCH)]
+        return tuple(np.concatenate([np.asarray(o[k]) for o in outs])[:n] for k in range(3))
+
+    return run
+
+
+def _joined(*flight_sets):
+    """Several `_flights` results as one batch."""
+    cases = [c for fs in flight_sets for c in fs[0]]
+    courses = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *[fs[1] for fs in flight_sets])
+    return cases, courses, np.concatenate([fs[2] for fs in flight_sets])
+
+
+SWEEP_YAWS = (0.7, -2.5)  # gate headings of the flights below (frames off the world axes)
+
+
+def _flights(directions, offsets, speeds=SPEEDS_MPS, phases=PHASES, yaws=SWEEP_YAWS):
+    """Straight flights at constant speed sampled once per control step: point j at path
+    parameter s_j = SWEEP_FROM_M + (j + phase) * v * dt (held at SWEEP_TO_M once past it), at
+    `offset + s * direction` in the gate's frame. Returns the cases, courses and world points."""
+    n_steps = FLIGHT_POINTS - 1
+    assert n_steps * min(speeds) * CONTROL_DT_S > SWEEP_TO_M - SWEEP_FROM_M
+    cases, local, yaw_of = [], [], []
+    for name, direction in directions.items():
+        for offset in offsets:
+            for v in speeds:
+                for phase in phases:
+                    s = np.minimum(SWEEP_FROM_M + (np.arange(n_steps + 1) + phase) * v * CONTROL_DT_S,
+                                   SWEEP_TO_M)
+                    for yaw in yaws:
+                        cases.append(dict(direction=name, offset=offset, speed=v, phase=phase, s=s))
+                        local.append(np.asarray(offset)[None] + s[:, None] * np.asarray(direction)[None])
+                        yaw_of.append(yaw)
+    local, yaw_of = np.asarray(local), np.asarray(yaw_of)[:, None]
+    forward = np.stack([np.cos(yaw_of), np.sin(yaw_of), np.zeros_like(yaw_of)], -1)
+    left = np.stack([-np.sin(yaw_of), np.cos(yaw_of), np.zeros_like(yaw_of)], -1)
+    points = CENTRE + local[..., :1] * forward + local[..., 1:2] * left + local[..., 2:] * [0.0, 0.0, 1.0]
+    return cases, _one_gate_courses(yaw_of[:, 0]), points.astype(np.float32)
+
+
+IN_PLANE = {"along y": (0.0, 1.0, 0.0), "along z": (0.0, 0.0, 1.0),
+            "diagonal": (0.0, math.sqrt(0.5), math.sqrt(0.5))}
+
+
+def test_flight_along_the_gate_plane_hits_the_first_bar_on_the_right_step(sweep):
+    # Through the middle of the gate, in its plane (x = 0) or 10 cm in front of it: the first bar
+    # on the way (the right bar along y, the bottom one along z, the bottom-right corner on the
+    # diagonal) is touched when the sphere's centre comes within the radius of its outer face.
+    # In front of the bar by dx beyond its half depth, that is sqrt(r^2 - dx^2) of the face's
+    # plane; along the diagonal the face distance is sqrt(2) times the in-plane distance.
+    cases, courses, points = _flights(IN_PLANE, [(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)])
+    _, frame, _ = sweep(courses, points)
+    endpoint_misses = 0
+    for case, hits in zip(cases, frame):
+        dx = max(case["offset"][0] - HALF_DEPTH, 0.0)
+        reach = math.sqrt(RADIUS_M**2 - dx**2)
+        s_touch = -(OUTER * math.sqrt(2) + reach) if case["direction"] == "diagonal" else -(OUTER + reach)
+        s = case["s"]
+        expected = int(np.argmax(s[1:] >= s_touch))  # the segment that reaches s_touch
+        assert hits.any(), case
+        assert int(np.argmax(hits)) == expected, case
+        # The fault this replaces: no sampled position within the radius of any bar, at any speed
+        # where a step (v dt) is longer than a bar plus the sphere's diameter.
+        if case["direction"] == "along y" and case["offset"][0] == 0.0:
+            bars = np.abs(np.abs(s) - (HALF + GATE_FRAME_WIDTH_M / 2))  # from each bar's mid-line
+            endpoint_misses += bool(np.all(bars > GATE_FRAME_WIDTH_M / 2 + RADIUS_M))
+    assert endpoint_misses >= 4  # fast flights whose every sample misses the bars
+
+
+def test_flight_one_centimetre_clear_of_the_frame_does_not_crash(sweep):
+    clear = RADIUS_M + 0.01
+    # In front of and behind the frame, clear of its faces by the radius + 1 cm, along the plane;
+    # beside the side bars' and above the top bar's outer edges, in the plane itself.
+    _, courses, points = _joined(
+        _flights(IN_PLANE, [(HALF_DEPTH + clear, 0.0, 0.0), (-HALF_DEPTH - clear, 0.0, 0.0)]),
+        _flights({"along z": IN_PLANE["along z"]}, [(0.0, OUTER + clear, 0.0), (0.0, -OUTER - clear, 0.0)]),
+        _flights({"along y": IN_PLANE["along y"]}, [(0.0, 0.0, OUTER + clear)]))
+    _, frame, _ = sweep(courses, points)
+    assert not frame.any()
+
+
+def test_flight_through_the_aperture_passes_once_at_any_speed(sweep):
+    normal = {"along x": (1.0, 0.0, 0.0)}
+    edge = HALF - RADIUS_M
+    clear = _flights(normal, [(0.0, 0.0, 0.0), (0.0, edge - 0.01, 0.0), (0.0, 0.0, -(edge - 0.01))])
+    # 1 cm closer to the edge than the radius: the body clips the bar, whatever the speed.
+    clipping = _flights(normal, [(0.0, edge + 0.01, 0.0), (0.0, 0.0, edge + 0.01)])
+    cases, courses, points = _joined(clear, clipping)
+    passed, frame, floor = sweep(courses, points)
+    n_clear = len(clear[0])
+    assert not frame[:n_clear].any() and not floor.any()
+    for case, p in zip(cases[:n_clear], passed[:n_clear]):
+        assert p.sum() == 1 and int(np.argmax(p)) == int(np.argmax(case["s"][1:] >= 0.0)), case
+    assert frame[n_clear:].any(axis=1).all()
+
+
+@pytest.mark.parametrize("yaw", YAWS[:2])
+def test_segment_frame_distance_of_a_crossing_segment_is_zero(yaw):
+    # A 1 m step (50 m/s) whose ends are 0.46 m either side of the right bar's outer / inner edge.
+    dist = jax.jit(segment_frame_distance)
+    y = HALF + GATE_FRAME_WIDTH_M / 2
+    args = (jnp.asarray(CENTRE), jnp.asarray(yaw), jnp.asarray(GATE_SIZE_M))
+    for x, expected in ((0.0, 0.0), (0.3, 0.3 - HALF_DEPTH)):  # in the plane; 0.3 m in front
+        p0, p1 = (jnp.asarray(world((x, -y + dy, 0.0), yaw)) for dy in (-0.5, 0.5))
+        assert float(dist(p0, p1, *args)) == pytest.approx(expected, abs=1e-5)
+        # Only the sweep sees the bar: both ends are far from it.
+        for p in (p0, p1):
+            assert float(dist(p, p, *args)) == pytest.approx(math.hypot(0.46, max(x - HALF_DEPTH, 0)), abs=1e-5)
+
+
+def test_floor_is_touched_at_the_body_radius(sweep):
+    course = _one_gate_courses([0.0, 0.0])
+    just = [FLOOR_CLEARANCE_M + RADIUS_M - 0.005, FLOOR_CLEARANCE_M + RADIUS_M + 0.005]
+    # From 1 m down to z in one step, then held there (a flight of the shared compiled length).
+    points = np.array([[[20.0, 0.0, 1.0]] + [[20.0, 0.3, z]] * (FLIGHT_POINTS - 1) for z in just])
+    _, frame, floor = sweep(course, points.astype(np.float32))
+    np.testing.assert_array_equal(floor[:, 0], [True, False])  # 5 mm into / short of the clearance
+    assert not frame.any()
+
+
+def test_collision_radius_is_the_rotor_tips_reach():
+    # Every geom of the drone in the render model (body box, arms, propeller discs), at rest:
+    # the farthest reach in the rotor plane is the radius; out of it, the discs' 1.9 cm height
+    # adds under 2 mm.
+    params = DroneParams()
+    model = mj_model(params, visual=True)
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "drone")
+    points = []
+    angles = np.linspace(0.0, 2 * np.pi, 721)
+    for g in np.flatnonzero(model.geom_bodyid == body):
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+        rot = rot.reshape(3, 3)
+        size, kind = model.geom_size[g], model.geom_type[g]
+        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+            local = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * size
+        elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            rim = np.stack([size[0] * np.cos(angles), size[0] * np.sin(angles), np.zeros_like(angles)], -1)
+            local = np.concatenate([rim + [0, 0, size[1]], rim - [0, 0, size[1]]])
+        elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:  # a segment along local z, radius size[0]
+            cap = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], -1) * size[0]
+            local = np.concatenate([cap + [0, 0, size[1] + s * size[0]] for s in (-1, 0, 1)]
+                                   + [cap - [0, 0, size[1] + s * size[0]] for s in (-1, 0, 1)])
+        else:
+            raise AssertionError(f"geom {g} of type {kind}: extent not worked out here")
+        points.append(model.geom_pos[g] + local @ rot.T)
+    points = np.concatenate(points)
+    planar = np.max(np.hypot(points[:, 0], points[:, 1]))
+    assert planar == pytest.approx(params.radius_m, abs=1e-4)
+    assert planar == pytest.approx(params.arm_length_m + 0.06, abs=1e-4)  # arm + propeller
+    assert params.radius_m <= np.max(np.linalg.norm(points, axis=1)) <= params.radius_m + 0.002
 
 
 # -- Track Alpha -----------------------------------------------------------------------------
