@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, NoReturn
 
 PROG = "python -m icarus_jax.eval"
+COURSES = ("track_alpha", "random", "random_max")  # harness.COURSES, without importing JAX here
 
 
 class CliError(Exception):
@@ -42,8 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pilot", choices=("scripted",), help="score the scripted reference pilot")
     p.add_argument("--pretrained", action="store_true", help="score the policy shipped in the package")
     p.add_argument("--episodes", type=int, default=None, help="episodes (default 100, seeds 42 + i)")
-    p.add_argument("--course", choices=("track_alpha", "random"), default="track_alpha",
-                   help="track_alpha (the benchmark) or random (held-out 10-gate courses of the last stage)")
+    p.add_argument("--course", choices=COURSES, default="track_alpha",
+                   help="track_alpha (the benchmark), random (held-out 10-gate courses of the last stage, "
+                   "seeds 10000 + i) or random_max (the same courses with the last stage's dynamics "
+                   "randomization and wind at their maximum)")
     p.add_argument("--max-steps", type=int, default=None,
                    help="control steps per episode (default 2000; fewer is not the benchmark)")
     p.add_argument("--json", metavar="PATH", help="write the versioned results JSON here")

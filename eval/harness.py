@@ -14,8 +14,19 @@ The gates themselves, the drone's dynamics and the policy's actions never vary. 
 when the lap is complete (all 10 gates in order), on a crash (gate frame, floor, out of bounds)
 or by timing out: 2000 steps, or 300 steps (6 s) without passing the next gate.
 
-A second course family, "random", scores generalization: 10-gate courses drawn from the last
-default curriculum stage, episode i from `PRNGKey(10_000 + i)` (seeds training never uses first).
+Held-out course families for generalization (`--course NAME`):
+
+- "random": 10-gate courses drawn from the last default curriculum stage with its randomization
+  (gate jitter, size noise, heading noise, mean wind up to 0.7 x its 3 m/s limit plus gusts, mass,
+  thrust and drag each within +-10%), episode i from `PRNGKey(10_000 + i)`;
+- "random_max": the same courses (the same seeds draw the same gates and starts) with the
+  randomization at its maximum: mass, thrust and drag each at 1 +- the stage's dynamics_noise
+  (the side of nominal the ordinary draw fell on, so all eight corners occur), and the mean wind
+  at the stage's 3 m/s limit in the ordinary draw's direction, gusts on top, the sum capped at the
+  limit as in every episode.
+
+Training draws its courses from split PRNG keys, never from these integer seeds; checkpoint
+selection uses its own seeds (`icarus_jax.eval.selection`), disjoint from both families.
 """
 
 from __future__ import annotations
@@ -35,9 +46,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from icarus_jax.envs.course import (
-    TRACK_ALPHA_GATE_SIZE_M, TRACK_ALPHA_HEIGHT_M, TRACK_ALPHA_N_GATES, TRACK_ALPHA_RADIUS_M)
-from icarus_jax.envs.drone import FLOOR_CLEARANCE_M, MAX_GATES, DroneParams
-from icarus_jax.envs.env import RacingEnv, make_env
+    TRACK_ALPHA_GATE_SIZE_M, TRACK_ALPHA_HEIGHT_M, TRACK_ALPHA_N_GATES, TRACK_ALPHA_RADIUS_M, below_floor)
+from icarus_jax.envs.drone import MAX_GATES, DroneParams, DynamicsScale
+from icarus_jax.envs.env import RacingEnv
 from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig
 from icarus_jax.eval.grade import grade as grade_of
 
@@ -50,8 +61,8 @@ HEIGHT_M = TRACK_ALPHA_HEIGHT_M
 GATE_SIZE_M = TRACK_ALPHA_GATE_SIZE_M
 MAX_STEPS = 2000
 GATE_TIME_BUDGET_STEPS = 300  # a stall longer than this between gates times the episode out
-RANDOM_SEED_BASE = 10_000  # held-out seeds of the generalization course family
-COURSES = ("track_alpha", "random")
+RANDOM_SEED_BASE = 10_000  # held-out seeds of the generalization course families
+COURSES = ("track_alpha", "random", "random_max")
 
 PolicyFn = Callable[[Any, jax.Array], jax.Array]  # (params, obs (73,)) -> action (4,) in [-1, 1]
 
@@ -72,7 +83,7 @@ def course_stage(course: str) -> StageConfig:
     """The single stage an evaluation env is built from."""
     if course == "track_alpha":
         return TRACK_ALPHA_STAGE
-    if course == "random":
+    if course in ("random", "random_max"):
         return RANDOM_COURSE_STAGE
     raise ValueError(f"course={course!r}: must be one of {', '.join(COURSES)}")
 
@@ -82,12 +93,36 @@ def default_seed_base(course: str) -> int:
     return SEED_BASE if course == "track_alpha" else RANDOM_SEED_BASE
 
 
+class MaxRandomizationEnv(RacingEnv):
+    """The "random_max" family: every episode's draw pushed to the limits of its stage.
+
+    The course, start and directions are the ordinary draw's (the same seed gives the same course
+    as "random"); the mass, thrust and drag multipliers go to 1 +- dynamics_noise on the side of 1
+    they were drawn on, and the mean wind to the stage's wind limit in its drawn direction.
+    """
+
+    def _new_episode(self, key, stage, course=None):
+        data, race = super()._new_episode(key, stage, course)
+        row = self.table.at(stage)
+
+        def extreme(scale):
+            return 1.0 + jnp.where(scale >= 1.0, 1.0, -1.0) * row.dynamics_noise
+
+        wind = race.wind_mean
+        speed = jnp.linalg.norm(wind)
+        direction = jnp.where(speed > 0.0, wind / jnp.maximum(speed, 1e-9), jnp.array([1.0, 0.0, 0.0]))
+        dyn = DynamicsScale(mass=extreme(race.dyn.mass), thrust=extreme(race.dyn.thrust),
+                            drag=extreme(race.dyn.drag))
+        return data, race.replace(dyn=dyn, wind_mean=row.wind_max_mps * direction)
+
+
 @functools.lru_cache(maxsize=8)
 def make_eval_env(course: str = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
                   drone: DroneParams = DroneParams()) -> RacingEnv:
     """The evaluation env: one stage, no auto-reset (finished episodes are frozen instead)."""
-    return make_env(stages=(course_stage(course),), action_mode=action_mode, auto_reset=False,
-                    max_episode_steps=max_steps, drone=drone)
+    env_class = MaxRandomizationEnv if course == "random_max" else RacingEnv
+    return env_class(stages=(course_stage(course),), action_mode=action_mode, auto_reset=False,
+                     max_episode_steps=max_steps, drone=drone)
 
 
 def harness_hash(course: str = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
@@ -282,7 +317,7 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max
 
     final_pos = np.asarray(raw["final_pos"], np.float64)
     out_of_bounds = np.any(final_pos < raw["bounds_lo"], -1) | np.any(final_pos > raw["bounds_hi"], -1)
-    floor = final_pos[:, 2] < FLOOR_CLEARANCE_M
+    floor = below_floor(final_pos[:, 2], DroneParams().radius_m)  # the eval env's drone
     crash_cause = np.where(~crashed, "", np.where(floor, "floor", np.where(out_of_bounds, "bounds", "gate")))
 
     n_course = int(n_gates_ep.max())

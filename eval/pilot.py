@@ -123,8 +123,8 @@ RANDOM_COURSE_GAINS = PilotGains(cruise_speed_mps=7.0)
 
 
 def gains_for_course(course: str) -> PilotGains:
-    """The pilot's gains for an evaluation course family ("track_alpha" or "random")."""
-    return RANDOM_COURSE_GAINS if course == "random" else TRACK_ALPHA_GAINS
+    """The pilot's gains for an evaluation course family ("track_alpha", "random", "random_max")."""
+    return RANDOM_COURSE_GAINS if course in ("random", "random_max") else TRACK_ALPHA_GAINS
 
 
 def as_arrays(gains: PilotGains) -> PilotGains:

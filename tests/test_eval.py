@@ -288,3 +288,101 @@ def test_random_course_family_is_defined():
     with pytest.raises(ValueError, match="course"):
         harness.course_stage("moon")
     assert jax.tree_util.tree_leaves(as_arrays(TRACK_ALPHA_GAINS))  # gains are a pytree of arrays
+
+
+def test_cli_course_choices_are_the_harness_families():
+    assert cli.COURSES == harness.COURSES == ("track_alpha", "random", "random_max")
+
+
+def test_max_randomization_family_draws_extreme_dynamics_and_full_wind():
+    # The same 64 held-out seeds in both families: same courses, dynamics and wind at the limits.
+    stage = harness.course_stage("random_max")
+    assert stage == harness.RANDOM_COURSE_STAGE and harness.default_seed_base("random_max") == 10_000
+    assert stage.dynamics_noise == pytest.approx(0.1) and stage.wind_max_mps == pytest.approx(3.0)
+    keys = jax.vmap(jax.random.PRNGKey)(10_000 + jnp.arange(64, dtype=jnp.uint32))
+    envs = {c: harness.make_eval_env(c) for c in ("random", "random_max")}
+    drawn = jax.jit(lambda k: {c: jax.vmap(e.reset)(k).info["race"] for c, e in envs.items()})(keys)  # one compile
+    ordinary, extreme = drawn["random"], drawn["random_max"]
+    for field in ("pos", "yaw", "size", "start_pos", "start_yaw"):
+        np.testing.assert_array_equal(np.asarray(getattr(extreme.course, field)),
+                                      np.asarray(getattr(ordinary.course, field)), err_msg=field)
+    for name in ("mass", "thrust", "drag"):
+        x, x_ordinary = np.asarray(getattr(extreme.dyn, name)), np.asarray(getattr(ordinary.dyn, name))
+        assert np.all(np.abs(x_ordinary - 1.0) < 0.1)  # the ordinary draw is inside the range ...
+        np.testing.assert_allclose(np.abs(x - 1.0), 0.1, atol=1e-6)  # ... this one at its ends,
+        np.testing.assert_array_equal(np.sign(x - 1.0), np.sign(x_ordinary - 1.0))  # on its side
+    signs = np.stack([np.sign(np.asarray(getattr(extreme.dyn, n)) - 1.0) for n in ("mass", "thrust", "drag")], -1)
+    assert len({tuple(s) for s in signs}) == 8  # every corner of the range occurs
+    wind, wind_ordinary = np.asarray(extreme.wind_mean), np.asarray(ordinary.wind_mean)
+    np.testing.assert_allclose(np.linalg.norm(wind, axis=-1), 3.0, atol=1e-5)  # at the limit
+    assert np.all(np.linalg.norm(wind_ordinary, axis=-1) <= 0.7 * 3.0 + 1e-5)  # vs up to 0.7 x
+    cosine = np.sum(wind * wind_ordinary, -1) / (3.0 * np.linalg.norm(wind_ordinary, axis=-1))
+    np.testing.assert_allclose(cosine, 1.0, atol=1e-5)  # in the drawn direction
+    assert np.all(wind[:, 2] == 0.0)
+
+
+# -- checkpoint selection on validation episodes ----------------------------------------------------
+
+def test_validation_seeds_are_disjoint_from_benchmark_and_held_out():
+    from icarus_jax.eval import selection
+    n = 10_000  # TrainConfig's largest eval_episodes
+    sets = selection.validation_sets(n)
+    assert [s.course for s in sets] == ["track_alpha", "random"]
+    taken = {s.course: set(range(s.seed_base, s.seed_base + s.episodes)) for s in sets}
+    benchmark = set(range(harness.SEED_BASE, harness.SEED_BASE + n))
+    held_out = set(range(harness.RANDOM_SEED_BASE, harness.RANDOM_SEED_BASE + n))
+    assert not taken["track_alpha"] & benchmark
+    assert not taken["random"] & held_out and not taken["random"] & benchmark
+
+
+def test_selection_ranks_validation_kpis_not_the_benchmark():
+    from icarus_jax.eval.selection import selection_key
+
+    def kpis(letter, completion, lap):
+        return {"grade": SEED_GRADES[letter], "completion_rate": completion, "mean_lap_time_s": lap}
+    good_on_benchmark = {"kpis": kpis("S", 1.0, 3.5), "validation": {"kpis": kpis("C", 0.3, 6.0)}}
+    good_on_validation = {"kpis": kpis("C", 0.3, 6.0), "validation": {"kpis": kpis("S", 0.95, 4.0)}}
+    assert selection_key(good_on_validation) < selection_key(good_on_benchmark)
+    # Without a validation section (a custom evaluator, an older best/eval.json): its own KPIs.
+    assert selection_key({"kpis": kpis("A", 0.8, 5.0)}) == rank_key(kpis("A", 0.8, 5.0))
+
+
+def test_pooled_validation_kpis_by_hand(pilot, constant_results):
+    from icarus_jax.eval.selection import pooled_kpis
+    floor = constant_results["floor"]  # 100 crashes
+    pooled = pooled_kpis([pilot, floor])
+    n_done = int(pilot.episodes["completed"].sum())
+    n_crash = int(pilot.episodes["crashed"].sum()) + 100
+    assert pooled["episodes"] == PILOT_EPISODES + 100
+    assert pooled["completion_rate"] == n_done / 108 and pooled["crash_rate"] == n_crash / 108
+    assert pooled["grade"] == grade(n_done / 108, n_crash / 108)
+    assert pooled["mean_lap_time_s"] == pilot.kpis["mean_lap_time_s"]  # Track Alpha's own laps
+
+
+def test_periodic_evaluation_records_benchmark_and_validation(constant_results, monkeypatch):
+    from icarus_jax.eval import selection
+    # What the trainer's evaluator asks the harness for, answered with the hover (all time out)
+    # and motors-off (all crash) results: no new compile.
+    calls = []
+
+    def fake_evaluate(policy_fn, params, *, episodes, course="track_alpha", seed_base=None,
+                      action_mode="ctbr", max_steps=harness.MAX_STEPS):
+        calls.append((course, seed_base, episodes, max_steps))
+        return constant_results["hover" if seed_base in (None, 100_000) else "floor"]
+
+    monkeypatch.setattr(harness, "evaluate", fake_evaluate)
+    doc = selection.evaluate_for_selection(constant_policy, jnp.float32(0.0), episodes=100)
+    assert calls == [("track_alpha", None, 100, 2000), ("track_alpha", 100_000, 100, 2000),
+                     ("random", 200_000, 100, 2000)]
+    assert doc["kpis"] == constant_results["hover"].kpis  # the benchmark's document, as before
+    assert doc["harness_version"] == "1.0" and doc["eval"]["seed_base"] == 42
+    val = doc["validation"]
+    assert [(s["course"], s["seeds"]) for s in val["sets"]] == [
+        ("track_alpha", "100000..100099"), ("random", "200000..200099")]
+    assert val["sets"][1]["kpis"] == constant_results["floor"].kpis
+    # Pooled: 100 time-outs and 100 crashes.
+    assert val["kpis"]["episodes"] == 200
+    assert (val["kpis"]["completion_rate"], val["kpis"]["crash_rate"], val["kpis"]["timeout_rate"]) == (0.0, 0.5, 0.5)
+    assert val["kpis"]["grade"] == SEED_GRADES["D"] and val["kpis"]["mean_lap_time_s"] is None
+    assert selection.selection_key(doc) == rank_key(val["kpis"])
+    json.dumps(doc)  # JSON-ready as the trainer writes it

@@ -169,6 +169,41 @@ def test_tiny_training_improves_gates_passed():
     assert last > 0.4, history
 
 
+# -- best/ is chosen on validation episodes ----------------------------------------------------
+# The tiny config of tests/test_resume.py (the same compiled chunk: the persistent cache serves it),
+# saving a checkpoint only at the end.
+TINY_CFG = dataclasses.replace(PRESETS["smoke"], num_envs=16, unroll_length=8, num_minibatches=2,
+                               update_epochs=1, hidden=(32, 32), iterations_per_chunk=2,
+                               checkpoint_every_chunks=10, eval_every_chunks=1)
+
+
+def _kpis(letter, completion, lap):
+    from icarus_jax.eval.grade import GRADE_STRINGS
+    return {"grade": GRADE_STRINGS[letter], "completion_rate": completion, "crash_rate": 0.0,
+            "mean_lap_time_s": lap}
+
+
+def test_best_checkpoint_is_chosen_on_validation_not_on_the_benchmark(tmp_path):
+    import json
+
+    from icarus_jax.train.loop import train
+    # Three evaluations: the benchmark gets better each time, the validation score worse after the
+    # second. best/ must hold the second (validation S at 4.0 s), not the third (benchmark S).
+    docs = iter([
+        {"kpis": _kpis("D", 0.0, None), "validation": {"kpis": _kpis("A", 0.8, 5.0), "sets": ["first"]}},
+        {"kpis": _kpis("C", 0.3, 7.0), "validation": {"kpis": _kpis("S", 0.95, 4.0), "sets": ["second"]}},
+        {"kpis": _kpis("S", 1.0, 3.5), "validation": {"kpis": _kpis("B", 0.5, 4.0), "sets": ["third"]}},
+    ])
+    cfg = dataclasses.replace(TINY_CFG, total_steps=6 * TINY_CFG.steps_per_iteration)
+    results = train(cfg, tmp_path / "run", show_progress=False, evaluator=lambda params: next(docs))
+    best = json.loads((tmp_path / "run" / "best" / "eval.json").read_text())
+    assert best["validation"]["sets"] == ["second"] and best["iteration"] == 4
+    assert best["kpis"] == _kpis("C", 0.3, 7.0)  # its benchmark result, recorded beside it
+    meta = json.loads((tmp_path / "run" / "best" / "policy.json").read_text())
+    assert meta["iteration"] == 4 and meta["validation_kpis"] == _kpis("S", 0.95, 4.0)
+    assert results["best_eval"] == _kpis("C", 0.3, 7.0)
+
+
 # -- the command --------------------------------------------------------------------------------
 @pytest.mark.parametrize("args, field", [
     (["--num-envs", "-3"], "num_envs"),

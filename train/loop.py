@@ -16,7 +16,7 @@ from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer, save_polic
 from icarus_jax.config import TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.stages import STAGE_SETS
-from icarus_jax.eval.grade import rank_key
+from icarus_jax.eval.selection import selection_key
 from icarus_jax.progress import MetricsLog, ProgressBar
 from icarus_jax.train.networks import make_networks, make_policy_fn
 from icarus_jax.train.step import (
@@ -64,14 +64,17 @@ class _StopFlag:
 
 
 def default_evaluator(config: TrainConfig) -> Callable[[Any], dict]:
-    """Track Alpha evaluation of a policy's parameters (100 seeds in one compiled call)."""
-    from icarus_jax.eval.harness import evaluate
+    """The periodic evaluation of a policy's parameters: the Track Alpha benchmark's results
+    document (for the logs) with, under "validation", the scores on episodes disjoint from it
+    that choose best/ (`icarus_jax.eval.selection`)."""
+    from icarus_jax.eval.selection import evaluate_for_selection
     from icarus_jax.envs.observation import OBS_SIZE
     nets, _ = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
     policy_fn = make_policy_fn(nets)
 
     def run(params) -> dict:
-        return evaluate(policy_fn, params, episodes=config.eval_episodes, action_mode=config.action_mode)
+        return evaluate_for_selection(policy_fn, params, episodes=config.eval_episodes,
+                                      action_mode=config.action_mode)
 
     return run
 
@@ -122,8 +125,9 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, sho
     best_key, best_kpis, last_eval = None, None, None
     best_file = run_dir / "best" / "eval.json"
     if best_file.is_file():
-        best_kpis = json.loads(best_file.read_text()).get("kpis")
-        best_key = rank_key(best_kpis) if best_kpis else None
+        best_doc = json.loads(best_file.read_text())
+        best_kpis = best_doc.get("kpis")
+        best_key = selection_key(best_doc) if best_kpis else None
 
     t_start = time.monotonic()
     compile_s = None
@@ -163,15 +167,21 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, sho
             if evaluator is not None and config.eval_every_chunks and (
                     chunks_done % config.eval_every_chunks == 0 or final):
                 last_eval = _evaluate_and_keep_best(evaluator, ts, config, run_dir, it_end, steps_end, wall)
-                k = rank_key(last_eval["kpis"])
+                # best/ is ranked on validation episodes, never on the benchmark it is graded on.
+                k = selection_key(last_eval)
                 if best_key is None or k < best_key:
                     best_key, best_kpis = k, last_eval["kpis"]
+                    validation = last_eval.get("validation")
                     save_policy(run_dir / "best", ts.params, config,
-                                {"iteration": it_end, "env_steps": steps_end, "kpis": best_kpis})
+                                {"iteration": it_end, "env_steps": steps_end, "kpis": best_kpis,
+                                 "validation_kpis": validation["kpis"] if validation else None})
                     (run_dir / "best" / "eval.json").write_text(json.dumps(last_eval, indent=2, default=float))
                 if bar:
+                    val = last_eval.get("validation")
                     log(f"\n[eval] iteration {it_end}: grade {last_eval['kpis'].get('grade')} "
-                        f"completion {last_eval['kpis'].get('completion_rate', 0):.2f}")
+                        f"completion {last_eval['kpis'].get('completion_rate', 0):.2f}"
+                        + (f"; validation {val['kpis']['grade'][0]} {val['kpis']['completion_rate']:.2f}"
+                           if val else ""))
             if final or stop.signal is not None or chunks_done % config.checkpoint_every_chunks == 0:
                 checkpointer.save(it_end, ts)
             if stop.signal is not None and not final:
