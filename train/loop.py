@@ -17,7 +17,7 @@ from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer, save_policy
 from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, ConfigError, TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.stages import STAGE_SETS
-from icarus_jax.eval.grade import rank_key
+from icarus_jax.eval.selection import selection_key
 from icarus_jax.progress import MetricsLog, ProgressBar, rewind_metrics
 from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
 from icarus_jax.runlock import RunLock
@@ -68,14 +68,17 @@ class _StopFlag:
 
 
 def default_evaluator(config: TrainConfig) -> Callable[[Any], dict]:
-    """Track Alpha evaluation of a policy's parameters (100 seeds in one compiled call)."""
-    from icarus_jax.eval.harness import evaluate
+    """The periodic evaluation of a policy's parameters: the Track Alpha benchmark's results
+    document (for the logs) with, under "validation", the scores on episodes disjoint from it
+    that choose best/ (`icarus_jax.eval.selection`)."""
+    from icarus_jax.eval.selection import evaluate_for_selection
     from icarus_jax.envs.observation import OBS_SIZE
     nets, _ = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
     policy_fn = make_policy_fn(nets)
 
     def run(params) -> dict:
-        return evaluate(policy_fn, params, episodes=config.eval_episodes, action_mode=config.action_mode)
+        return evaluate_for_selection(policy_fn, params, episodes=config.eval_episodes,
+                                      action_mode=config.action_mode)
 
     return run
 
@@ -213,8 +216,9 @@ def _train_locked(config, run_dir, checkpointer, cleanup, resume, overrides, sho
     best_key, best_kpis, last_eval = None, None, None
     best_file = run_dir / "best" / "eval.json"
     if best_file.is_file():
-        best_kpis = read_json(best_file).get("kpis")
-        best_key = rank_key(best_kpis) if best_kpis else None
+        best_doc = read_json(best_file)
+        best_kpis = best_doc.get("kpis")
+        best_key = selection_key(best_doc) if best_kpis else None
 
     t_start = time.monotonic()
     compile_s = None
@@ -254,15 +258,21 @@ def _train_locked(config, run_dir, checkpointer, cleanup, resume, overrides, sho
             if evaluator is not None and config.eval_every_chunks and (
                     chunks_done % config.eval_every_chunks == 0 or final):
                 last_eval = _evaluate_and_keep_best(evaluator, ts, config, run_dir, it_end, steps_end, wall)
-                k = rank_key(last_eval["kpis"])
+                # best/ is ranked on validation episodes, never on the benchmark it is graded on.
+                k = selection_key(last_eval)
                 if best_key is None or k < best_key:
                     best_key, best_kpis = k, last_eval["kpis"]
+                    validation = last_eval.get("validation")
                     save_policy(run_dir / "best", ts.params, config,
-                                {"iteration": it_end, "env_steps": steps_end, "kpis": best_kpis})
+                                {"iteration": it_end, "env_steps": steps_end, "kpis": best_kpis,
+                                 "validation_kpis": validation["kpis"] if validation else None})
                     write_json(run_dir / "best" / "eval.json", last_eval)
                 if bar:
+                    val = last_eval.get("validation")
                     log(f"\n[eval] iteration {it_end}: grade {last_eval['kpis'].get('grade')} "
-                        f"completion {last_eval['kpis'].get('completion_rate', 0):.2f}")
+                        f"completion {last_eval['kpis'].get('completion_rate', 0):.2f}"
+                        + (f"; validation {val['kpis']['grade'][0]} {val['kpis']['completion_rate']:.2f}"
+                           if val else ""))
             if final or stop.signal is not None or chunks_done % config.checkpoint_every_chunks == 0:
                 checkpointer.save(it_end, ts)
             if stop.signal is not None and not final:
