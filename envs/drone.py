@@ -137,7 +137,7 @@ def build_mjcf(params: DroneParams = DroneParams(), render_gate_size_m: float = 
     gates_xml = "\n".join(gates)
     text = f"""<mujoco model="icarus_racing_quad">
   <option timestep="{params.physics_dt_s}" integrator="Euler" jacobian="sparse" gravity="0 0 -{GRAVITY_MPS2}">
-    <flag contact="disable" constraint="disable"/>
+    <flag contact="disable" constraint="disable" eulerdamp="disable"/>
   </option>
   <default><geom contype="0" conaffinity="0"/></default>
   <visual><global offwidth="640" offheight="480"/></visual>
@@ -232,6 +232,7 @@ class Drone:
         self.params = params
         self.action_mode = ActionMode(action_mode)
         self.model = mjx_model(params)
+        self._allocation = jnp.asarray(params.allocation(), jnp.float32)
         self._mixer = jnp.asarray(np.linalg.inv(params.allocation()), jnp.float32)
         self._inertia = jnp.asarray(params.inertia_kgm2, jnp.float32)
         self._rate_gain = jnp.asarray(
@@ -242,6 +243,20 @@ class Drone:
         )
         # The drone body's index: the first body after the world.
         self._body = 1
+        host = mj_model(params, visual=False)
+        # The lean substep below leaves out every stage this model has nothing for; check once
+        # that this is still that model (a free body, no contacts, constraints, springs,
+        # dampers, tendons or sensors, Euler without implicit damping).
+        off = mujoco.mjtDisableBit
+        needed_off = off.mjDSBL_CONTACT | off.mjDSBL_CONSTRAINT | off.mjDSBL_EULERDAMP
+        if not ((host.opt.disableflags & needed_off) == needed_off and host.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+                and host.njnt == 1 and host.ntendon == 0 and host.nsensor == 0 and not host.dof_damping.any()
+                and not host.jnt_stiffness.any() and not host.body_gravcomp.any()):
+            raise ValueError("Drone's lean substep needs the free-body model of build_mjcf")
+        # With the centre of mass on the free joint, the joint-space mass matrix is constant
+        # (diag(m, m, m) and the body-frame inertia), so it is factored once per control step
+        # instead of at every substep.
+        self._mass_matrix_constant = bool(np.allclose(host.body_ipos[self._body], 0.0))
 
     def motor_commands(self, action: jax.Array, body_rate: jax.Array) -> jax.Array:
         """Commanded motor thrusts (4,) N, saturated, from the action and body rates (rad/s)."""
@@ -257,6 +272,36 @@ class Drone:
         wrench = jnp.concatenate([collective[None], torque])
         return jnp.clip(self._mixer @ wrench, 0.0, fmax)
 
+    def _position_stage(self, data: mjx.Data) -> mjx.Data:
+        """Poses of bodies and sites and the centre-of-mass frame quantities, from qpos."""
+        return mjx.com_pos(self.model, mjx.kinematics(self.model, data))
+
+    def _mass_stage(self, data: mjx.Data) -> mjx.Data:
+        """The joint-space mass matrix and its factorization (needs `_position_stage` first)."""
+        return mjx.factor_m(self.model, mjx.crb(self.model, data))
+
+    def physics_step(self, data: mjx.Data) -> mjx.Data:
+        """One physics step of the free body under the wrench in `data.xfrc_applied`.
+
+        `mjx.step` runs, in order: position (kinematics, com_pos, camlight, tendon, crb,
+        factor_m, collision, constraints, transmission), velocity (com_vel, passive, rne),
+        actuation, acceleration, the constraint solver, sensors and the Euler integrator. A
+        free body without contacts, constraints, tendons, springs, dampers or sensors, whose
+        rotor forces arrive as one body wrench (see `control_step`), needs only kinematics,
+        com_pos, crb, factor_m, com_vel, rne, acceleration and Euler. `data.ctrl` is a record
+        of the motor thrusts and is not read here (no actuator stage)."""
+        m = self.model
+        d = self._position_stage(data)
+        if not self._mass_matrix_constant:
+            d = self._mass_stage(d)
+        d = mjx.rne(m, mjx.com_vel(m, d))
+        # Passive and actuator forces are zero (no springs or dampers; rotors act via xfrc).
+        d = d.replace(qfrc_passive=jnp.zeros_like(d.qfrc_passive), qfrc_actuator=jnp.zeros_like(d.qfrc_actuator))
+        d = mjx.fwd_acceleration(m, d)
+        # No constraints: the smooth acceleration is the acceleration (as mjx.forward does).
+        d = d.replace(qacc=d.qacc_smooth)
+        return mjx.euler(m, d)
+
     def control_step(
         self,
         data: mjx.Data,
@@ -268,6 +313,9 @@ class Drone:
         """Advance one control step (`substeps` physics steps); returns new data and motor thrusts."""
         p = self.params
         lag = p.physics_dt_s / (p.motor_tau_s + p.physics_dt_s)  # exact for the implicit filter
+        if self._mass_matrix_constant:
+            # Any pose gives the same matrix; a fresh `mjx.make_data` holds none yet.
+            data = self._mass_stage(self._position_stage(data))
 
         def substep(carry, _):
             data, thrust = carry
@@ -279,13 +327,15 @@ class Drone:
             v_air = data.qvel[:3] - wind_mps
             speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
             drag = -scale.drag * (p.drag_linear_nspm + p.drag_quadratic_ns2pm2 * speed) * v_air
-            # A heavier drone accelerates less under the same forces: scale every non-gravity
-            # force by 1/mass_scale, applying the difference through xfrc_applied.
-            thrust_world = rot[:, 2] * jnp.sum(actual)
-            force = drag / scale.mass + thrust_world * (1.0 / scale.mass - 1.0)
-            xfrc = data.xfrc_applied.at[self._body, :3].set(force)
+            # The four rotors as one body wrench: what the site motors of the MJCF would apply
+            # (thrust along body z at each rotor, reaction torque about it), without MJX's
+            # per-actuator transmission Jacobians. A heavier drone accelerates less under the
+            # same forces: every non-gravity force is scaled by 1/mass_scale.
+            wrench = self._allocation @ actual  # collective N, body torque N m
+            force = (rot[:, 2] * wrench[0] + drag) / scale.mass
+            xfrc = data.xfrc_applied.at[self._body].set(jnp.concatenate([force, rot @ wrench[1:]]))
             data = data.replace(ctrl=actual, xfrc_applied=xfrc)
-            data = mjx.step(self.model, data)
+            data = self.physics_step(data)
             return (data, thrust), None
 
         (data, motor_thrust), _ = jax.lax.scan(substep, (data, motor_thrust), None, length=p.substeps)
