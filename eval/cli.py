@@ -22,6 +22,8 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any, NoReturn
 
+from icarus_jax.runtime import configure
+
 PROG = "python -m icarus_jax.eval"
 
 
@@ -124,6 +126,7 @@ def _run(args: argparse.Namespace) -> int:
     # Choose the headless GL backend before anything imports MuJoCo (JAX envs do).
     from icarus_jax.eval.video import configure_headless_gl
     configure_headless_gl()
+    configure()  # compilation cache, quiet MJX import (after the GL choice: it imports mujoco)
 
     from icarus_jax.eval import harness
 

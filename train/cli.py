@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from icarus_jax.config import PRESETS, ConfigError, TrainConfig, resolve_for_backend
+from icarus_jax.runtime import configure
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
@@ -72,6 +73,7 @@ def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    configure()  # compilation cache, quiet MJX import: before anything compiles or imports mujoco
     from icarus_jax.checkpoint import CheckpointError
     from icarus_jax.train.loop import RunError, TrainingDiverged, train
     try:

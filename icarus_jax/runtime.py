@@ -1,0 +1,80 @@
+"""Process setup for the command-line tools: JAX's persistent compilation cache, and a quiet MJX import.
+
+`configure()` is called by each CLI's `main()` before anything heavy is imported:
+
+- **Compilation cache.** Compiled XLA programs are kept on disk, so a second run with the same
+  shapes starts without recompiling. Where: `$ICARUS_JAX_CACHE` if set, else
+  `$XDG_CACHE_HOME/icarus_jax/xla`, else `~/.cache/icarus_jax/xla`. Programs that compiled in
+  under a second are not kept. A cache directory the user gave JAX already (the
+  `JAX_COMPILATION_CACHE_DIR` environment variable or `jax.config`) is left as it is.
+  Switch it off with `ICARUS_JAX_NO_COMPILE_CACHE=1`.
+- **MJX's import.** `from mujoco import mjx` prints "Failed to import warp: ..." and "Failed to
+  import mujoco_warp: ..." when the optional Warp backend is not installed (it is not needed
+  here). Exactly those lines are dropped; anything else printed during that import is passed on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import sys
+from pathlib import Path
+
+NO_CACHE_ENV = "ICARUS_JAX_NO_COMPILE_CACHE"
+CACHE_DIR_ENV = "ICARUS_JAX_CACHE"
+MIN_COMPILE_TIME_S = 1.0
+# What mujoco/mjx/warp/__init__.py prints when Warp is absent.
+_WARP_LINES = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def default_cache_dir() -> Path:
+    """Where compiled programs go unless the user said otherwise."""
+    if os.environ.get(CACHE_DIR_ENV):
+        return Path(os.environ[CACHE_DIR_ENV]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "icarus_jax" / "xla"
+
+
+def configure(compile_cache: bool = True) -> Path | None:
+    """Set up this process (see the module docstring); returns the cache directory in use, if any.
+
+    Call it before the first compilation. Safe to call more than once."""
+    import_mjx_quietly()
+    return enable_compile_cache() if compile_cache else None
+
+
+def enable_compile_cache() -> Path | None:
+    """Turn on JAX's persistent compilation cache unless switched off or set by the user."""
+    if os.environ.get(NO_CACHE_ENV, "").strip().lower() not in ("", "0", "false", "no"):
+        return None
+    import jax
+    current = jax.config.jax_compilation_cache_dir
+    if current:  # the user's own setting (or an earlier call) wins
+        return Path(current)
+    path = default_cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # an unwritable home: run without a cache rather than fail
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
+    return path
+
+
+def import_mjx_quietly() -> None:
+    """Import `mujoco.mjx` with its two Warp-absent lines dropped and nothing else changed."""
+    if "mujoco.mjx" in sys.modules:
+        return
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(captured):
+            from mujoco import mjx  # noqa: F401
+    finally:
+        sys.stdout.write(drop_warp_lines(captured.getvalue()))
+        sys.stdout.flush()
+
+
+def drop_warp_lines(text: str) -> str:
+    """`text` without the lines MJX prints when Warp is not installed."""
+    return "".join(line for line in text.splitlines(keepends=True) if not line.startswith(_WARP_LINES))
