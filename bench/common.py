@@ -11,6 +11,12 @@ from typing import Any, Callable
 
 import jax
 
+from icarus_jax.runtime import import_mjx_quietly
+
+# Benchmarks are scripts: drop MJX's "Failed to import warp" lines before anything imports it.
+# (No persistent compilation cache here: compile times are part of what they report.)
+import_mjx_quietly()
+
 
 def device_info() -> dict[str, Any]:
     dev = jax.devices()[0]

@@ -2,6 +2,14 @@
 auto-reset) against batch size, optionally with the 73->256->256->4 policy MLP in the loop.
 
     python -m bench.env_throughput --batch 1024 4096 16384 65536 --steps 100 --json out.json
+    python -m bench.env_throughput --batch 256 1024 --reference      # env / bare-MJX ratio
+
+`--reference` also steps, in the same process and at each batch size, (a) a minimal free-body
+quad (one body, four site motors, the same 0.005 s timestep and 4 substeps per control step,
+contacts and constraints off) with bare `mjx.step` and no racing logic, and (b) our drone's
+`Drone.control_step` alone (its physics substeps, no racing logic), and prints env / reference.
+`--substep mjx` runs the env with the full `mjx.step` as its physics substep (the before of the
+lean substep in envs/drone.py).
 """
 
 from __future__ import annotations
@@ -11,27 +19,117 @@ import time
 
 import jax
 import jax.numpy as jnp
+import mujoco
 
 from bench.common import device_info, peak_memory_bytes, print_table, time_call, write_json
 from mujoco import mjx
 
 from icarus_jax.envs import make_env
-from icarus_jax.envs.drone import mj_model
+from icarus_jax.envs.drone import Drone, DroneParams, DynamicsScale, build_mjcf, mj_model
 from icarus_jax.train.networks import make_networks, make_policy_fn
 
 
-def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, render_geoms: bool = False) -> dict:
+def reference_mjcf(params: DroneParams = DroneParams()) -> str:
+    """The reference quad: one free body with the drone's mass and inertia, four site motors."""
+    xy, sign = params.rotor_layout()
+    ixx, iyy, izz = params.inertia_kgm2
+    sites = "".join(f'<site name="r{i}" pos="{x:.5f} {y:.5f} 0"/>' for i, (x, y) in enumerate(xy))
+    motors = "".join(f'<motor site="r{i}" gear="0 0 1 0 0 {s * params.yaw_torque_per_thrust_m:.5f}" '
+                     f'ctrllimited="true" ctrlrange="0 {2 * params.max_motor_thrust_n:.4f}"/>'
+                     for i, s in enumerate(sign))
+    return f"""<mujoco model="reference_quad">
+  <option timestep="{params.physics_dt_s}" integrator="Euler" jacobian="sparse">
+    <flag contact="disable" constraint="disable"/>
+  </option>
+  <worldbody><body pos="0 0 1"><freejoint/>
+    <inertial pos="0 0 0" mass="{params.mass_kg}" diaginertia="{ixx} {iyy} {izz}"/>{sites}
+  </body></worldbody>
+  <actuator>{motors}</actuator>
+</mujoco>"""
+
+
+def _timed(run, carry, repeats: int, steps: int, batch: int) -> tuple[float, float]:
+    """(compile s, control steps/s) of `run(carry) -> carry`, fed its own output."""
+    t0 = time.perf_counter()
+    carry = run(carry)
+    jax.block_until_ready(carry)
+    compile_s = time.perf_counter() - t0
+    # A second warm-up call: MJX's output data may differ from a fresh `make_data` in weak
+    # types, which makes the call fed its own output trace and compile once more.
+    carry = run(carry)
+    jax.block_until_ready(carry)
+    holder = {"c": carry}
+
+    def once():
+        holder["c"] = run(holder["c"])
+        jax.block_until_ready(holder["c"])
+
+    median, _ = time_call(once, repeats)
+    return compile_s, batch * steps / median
+
+
+def measure_reference(batch: int, steps: int, repeats: int) -> dict:
+    """Bare `mjx.step` of the reference quad, `substeps` per control step, near hover."""
+    params = DroneParams()
+    model = mjx.put_model(mujoco.MjModel.from_xml_string(reference_mjcf(params)))
+    ctrl = params.hover_motor_thrust_n * (1.0 + 0.05 * jax.random.normal(jax.random.PRNGKey(0), (batch, 4)))
+    data = jax.vmap(lambda c: mjx.make_data(model).replace(ctrl=c))(ctrl)
+    step = jax.vmap(lambda d: mjx.step(model, d))
+
+    def run(data):
+        return jax.lax.scan(lambda d, _: (step(d), None), data, None, length=steps * params.substeps)[0]
+
+    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), data, repeats, steps, batch)
+    return {"batch": batch, "what": "reference quad, bare mjx.step", "compile_s": compile_s, "steps_per_s": sps}
+
+
+def measure_drone(batch: int, steps: int, repeats: int) -> dict:
+    """Our drone's `control_step` alone (its physics substeps), random actions, no racing logic."""
+    drone = Drone(DroneParams())
+    d0 = mjx.make_data(drone.model)
+    d0 = d0.replace(qpos=d0.qpos.at[2].set(50.0))
+    data = jax.vmap(lambda _: d0)(jnp.arange(batch))
+    thrust = jnp.full((batch, 4), drone.params.hover_motor_thrust_n, jnp.float32)
+    step = jax.vmap(lambda d, t, a: drone.control_step(d, t, a, jnp.zeros(3), DynamicsScale.nominal()))
+
+    def run(carry):
+        def body(c, _):
+            d, t, k = c
+            k, k_a = jax.random.split(k)
+            d, t = step(d, t, 0.2 * jax.random.uniform(k_a, (batch, 4), minval=-1.0, maxval=1.0))
+            return (d, t, k), None
+        return jax.lax.scan(body, carry, None, length=steps)[0]
+
+    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), (data, thrust, jax.random.PRNGKey(1)),
+                            repeats, steps, batch)
+    return {"batch": batch, "what": "Drone.control_step alone", "compile_s": compile_s, "steps_per_s": sps}
+
+
+def full_mjx_substep(env) -> None:
+    """Make the env's drone step its physics with the whole `mjx.step` (the before)."""
+    spec = mujoco.MjSpec.from_string(build_mjcf(env.params, visual=False))
+    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    full = mjx.put_model(spec.compile())
+    # The rotors arrive as a body wrench in xfrc_applied: zero controls keep the motors (whose
+    # transmission and actuation mjx.step still computes) from adding a second thrust.
+    env.drone.physics_step = lambda d: mjx.step(full, d.replace(ctrl=jnp.zeros_like(d.ctrl)))
+
+
+def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, render_geoms: bool = False,
+            substep: str = "lean") -> dict:
     env = make_env()
     if render_geoms:
         # The physics model before it dropped the ~50 render-only geoms: same bodies, joint,
         # mocap slots and actuators, so the drone runs unchanged on it (for the before/after).
         env.drone.model = mjx.put_model(mj_model(env.params, visual=True))
         env._data0 = mjx.make_data(env.drone.model)
+    if substep == "mjx":
+        full_mjx_substep(env)
     nets, params = make_networks(env.observation_size, env.action_size, (256, 256), jax.random.PRNGKey(1), -0.5)
     policy_fn = make_policy_fn(nets)
     step = jax.vmap(env.step)
 
-    def run(state, key):
+    def run(carry):
         def body(carry, _):
             s, k = carry
             k, k_a = jax.random.split(k)
@@ -40,43 +138,51 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
             else:
                 a = jax.random.uniform(k_a, (batch, 4), minval=-1.0, maxval=1.0)
             return (step(s, a), k), None
-        (state, key), _ = jax.lax.scan(body, (state, key), None, length=steps)
-        return state, key
+        return jax.lax.scan(body, carry, None, length=steps)[0]
 
-    run = jax.jit(run, donate_argnums=0)
     state = jax.jit(jax.vmap(lambda k: env.reset(k, stage)))(jax.random.split(jax.random.PRNGKey(0), batch))
     state = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
-    key = jax.random.PRNGKey(2)
-    t0 = time.perf_counter()
-    state, key = run(state, key)
-    jax.block_until_ready(state.obs)
-    compile_s = time.perf_counter() - t0
-    holder = {"s": state, "k": key}
-
-    def once():
-        holder["s"], holder["k"] = run(holder["s"], holder["k"])
-        jax.block_until_ready(holder["s"].obs)
-
-    median, _ = time_call(once, repeats)
-    return {"batch": batch, "policy": policy, "geoms": env.drone.model.ngeom, "compile_s": compile_s, "steps_per_s": batch * steps / median,
-            "ms_per_step": 1e3 * median / steps, "peak_mem_MiB": (peak_memory_bytes() or 0) / 2**20 or None}
+    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), (state, jax.random.PRNGKey(2)), repeats, steps, batch)
+    return {"batch": batch, "what": f"env ({substep} substep{', policy' if policy else ''})", "policy": policy,
+            "geoms": env.drone.model.ngeom, "compile_s": compile_s, "steps_per_s": sps,
+            "ms_per_step": 1e3 * batch / sps, "peak_mem_MiB": (peak_memory_bytes() or 0) / 2**20 or None}
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch", type=int, nargs="+", default=[64, 256, 1024])
     p.add_argument("--steps", type=int, default=50, help="control steps per timed call")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--policy", action="store_true", help="MLP policy in the loop")
     p.add_argument("--stage", type=int, default=0)
     p.add_argument("--render-geoms", action="store_true", help="step the model with its render geoms (the old physics model)")
+    p.add_argument("--substep", choices=("lean", "mjx"), default="lean",
+                   help="the env's physics substep: the lean one of envs/drone.py, or the full mjx.step")
+    p.add_argument("--reference", action="store_true",
+                   help="also time the bare-mjx.step reference quad and Drone.control_step alone; print ratios")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     info = device_info()
-    rows = [measure(b, args.steps, args.repeats, args.policy, args.stage, args.render_geoms) for b in args.batch]
+    rows, ratios = [], []
+    for b in args.batch:
+        env_row = measure(b, args.steps, args.repeats, args.policy, args.stage, args.render_geoms, args.substep)
+        rows.append(env_row)
+        if args.reference:
+            ref, drone = measure_reference(b, args.steps, args.repeats), measure_drone(b, args.steps, args.repeats)
+            rows += [drone, ref]
+            ratios.append({"batch": b, "env_per_s": env_row["steps_per_s"], "physics_per_s": drone["steps_per_s"],
+                           "reference_per_s": ref["steps_per_s"],
+                           "env/ref": env_row["steps_per_s"] / ref["steps_per_s"],
+                           "physics/ref": drone["steps_per_s"] / ref["steps_per_s"]})
     print(f"env throughput on {info['device']} ({info['backend']}), jax {info['jax']}, mujoco {info['mujoco']}")
-    print_table(rows, ["batch", "policy", "geoms", "compile_s", "steps_per_s", "ms_per_step", "peak_mem_MiB"])
-    write_json(args.json, {"bench": "env_throughput", "info": info, "args": vars(args), "rows": rows})
+    print("steps_per_s: control steps (50 Hz, 4 physics substeps each) per second over the whole batch")
+    print_table(rows, ["batch", "what", "geoms", "compile_s", "steps_per_s", "ms_per_step", "peak_mem_MiB"])
+    if ratios:
+        print("\nenv / reference (control steps/s; reference = minimal free-body quad, bare mjx.step x4, "
+              "no racing logic; physics = Drone.control_step alone):")
+        print_table(ratios, ["batch", "env_per_s", "physics_per_s", "reference_per_s", "env/ref", "physics/ref"])
+    write_json(args.json, {"bench": "env_throughput", "info": info, "args": vars(args), "rows": rows,
+                           "ratios": ratios})
 
 
 if __name__ == "__main__":

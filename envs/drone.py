@@ -289,7 +289,9 @@ class Drone:
         free body without contacts, constraints, tendons, springs, dampers or sensors, whose
         rotor forces arrive as one body wrench (see `control_step`), needs only kinematics,
         com_pos, crb, factor_m, com_vel, rne, acceleration and Euler. `data.ctrl` is a record
-        of the motor thrusts and is not read here (no actuator stage)."""
+        of the motor thrusts and is not read here (no actuator stage). When the mass matrix is
+        constant (see `__init__`), `data` must hold its factorization already: `control_step`
+        puts it there once per control step."""
         m = self.model
         d = self._position_stage(data)
         if not self._mass_matrix_constant:

@@ -1,0 +1,250 @@
+"""Where one training iteration's time goes: each part of the fused train step timed on its own.
+
+    python -m bench.profile_step                                # default GPU preset sizes
+    python -m bench.profile_step --envs 64 --unroll 8 --hidden 64 64   # a CPU smoke run
+    python -m bench.profile_step --trace /tmp/trace --xla-dump /tmp/xla
+
+Every part is its own jitted function at the iteration's batch size, timed as the median of
+repeated calls after a warm-up call (compile excluded), and compared with the whole fused
+iteration (train/step.py's chunk). The parts:
+
+  physics        `Drone.control_step` (its 4 physics substeps) vmapped over the envs, x unroll
+  env logic      `env.step` with the physics replaced by a no-op: motor/wind bookkeeping, gate
+                 events, rewards, observation and the auto-reset, x unroll
+  env step       the whole `env.step` (physics + env logic), x unroll: a check on the two above
+  reset          one `env.reset` of every env (new course, wind, dynamics, observation); shown
+                 per call: inside today's `env.step` it is also part of "env logic"
+  policy         policy MLP forward + Gaussian sampling + log-prob, x unroll
+  value          value MLP forward on unroll x envs observations; the step does it twice
+                 (rollout values and the bootstrap values of the final observations)
+  gae            advantages and targets over (unroll, envs)
+  ppo update     all epochs x minibatches of the PPO update on a fixed batch
+  curriculum     the curriculum scan over the iteration's (unroll, envs) episode outcomes
+
+"share" is each part's time per iteration over the fused iteration's. The parts run apart lose
+the fusion and overlap the fused program has, so they need not add up to exactly 100%.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import statistics
+import time
+from typing import Any, Callable
+
+from bench.common import device_info, print_table, write_json
+
+
+def _args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="default", help="the config these sizes override")
+    p.add_argument("--envs", type=int, default=None, help="num_envs (default: the preset's)")
+    p.add_argument("--unroll", type=int, default=None, help="unroll_length (default: the preset's)")
+    p.add_argument("--minibatches", type=int, default=None, help="num_minibatches (default: the preset's)")
+    p.add_argument("--epochs", type=int, default=None, help="update_epochs (default: the preset's)")
+    p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden widths (default: the preset's)")
+    p.add_argument("--chunk", type=int, default=2, help="iterations per fused call timed")
+    p.add_argument("--repeats", type=int, default=5, help="timed calls per part (median)")
+    p.add_argument("--trace", metavar="DIR", help="write a jax.profiler trace of one fused chunk (TensorBoard)")
+    p.add_argument("--xla-dump", metavar="DIR", help="dump the fused chunk's HLO (XLA_FLAGS=--xla_dump_to)")
+    p.add_argument("--json", default=None)
+    return p.parse_args()
+
+
+def _median_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
+    """(first call s, i.e. compile + run; median ms of the next `repeats` calls). `fn` blocks."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return first, 1e3 * statistics.median(times)
+
+
+def main() -> None:
+    args = _args()
+    if args.xla_dump:
+        # Before the backend starts; only the fused chunk's module ("jit_chunk").
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_dump_to={args.xla_dump} --xla_dump_hlo_module_re=.*jit_chunk.*").strip()
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from icarus_jax.config import PRESETS
+    from icarus_jax.envs.curriculum import update_curriculum
+    from icarus_jax.envs.drone import DynamicsScale
+    from icarus_jax.train.gae import compute_gae
+    from icarus_jax.train.loop import env_for
+    from icarus_jax.train.losses import Batch, ppo_loss
+    from icarus_jax.train.networks import sample_action
+    from icarus_jax.train.step import build, init_train_state, make_train_chunk
+
+    base = PRESETS[args.preset]
+    overrides = {k: v for k, v in dict(num_envs=args.envs, unroll_length=args.unroll,
+                                       num_minibatches=args.minibatches, update_epochs=args.epochs,
+                                       hidden=tuple(args.hidden) if args.hidden else None).items() if v is not None}
+    cfg = dataclasses.replace(base, iterations_per_chunk=args.chunk, **overrides).validate()
+    B, U, n = cfg.num_envs, cfg.unroll_length, cfg.steps_per_iteration
+    env = env_for(cfg)
+    ts = init_train_state(cfg, env)
+    nets, optimizer = build(cfg, env)
+    params = ts.params
+    key = jax.random.PRNGKey(1)
+    state0 = ts.env_state
+    rows: list[dict] = []
+
+    def add(part: str, calls: int, fn: Callable[[], Any]) -> None:
+        first, ms = _median_ms(fn, args.repeats)
+        rows.append({"part": part, "calls_per_iter": calls, "ms_per_call": ms, "ms_per_iter": ms * calls,
+                     "first_call_s": first})
+        print(f"  {part:<12} {ms:10.3f} ms per call (first call {first:.1f} s)", flush=True)
+
+    def blocking(jitted, *xs):
+        return lambda: jax.block_until_ready(jitted(*xs))
+
+    def random_actions(k):
+        return jax.random.uniform(k, (B, env.action_size), minval=-1.0, maxval=1.0)
+
+    print(f"profiling {B} envs x {U} steps, {cfg.num_minibatches} minibatches x {cfg.update_epochs} epochs, "
+          f"hidden {cfg.hidden} on {jax.default_backend()}", flush=True)
+
+    # -- physics alone -------------------------------------------------------------------
+    control = jax.vmap(env.drone.control_step)
+
+    @jax.jit
+    def physics(data, thrust, key):
+        def body(c, k):
+            d, t = c
+            d, t = control(d, t, random_actions(k), jnp.zeros((B, 3)), DynamicsScale(
+                mass=jnp.ones(B), thrust=jnp.ones(B), drag=jnp.ones(B)))
+            return (d, t), None
+        return jax.lax.scan(body, (data, thrust), jax.random.split(key, U))[0]
+
+    race = state0.info["race"]
+    add("physics", 1, blocking(physics, state0.pipeline_state, race.motor_thrust, key))
+
+    # -- env logic without physics, and the whole env step ------------------------------------
+    def rollout_fn(e):
+        step = jax.vmap(e.step)
+
+        @jax.jit
+        def run(s, key):
+            return jax.lax.scan(lambda s, k: (step(s, random_actions(k)), None), s, jax.random.split(key, U))[0]
+        return run
+
+    bare = env_for(cfg)
+    bare.drone.control_step = lambda data, thrust, action, wind, scale: (data, thrust)
+    add("env logic", 1, blocking(rollout_fn(bare), state0, key))
+    add("env step", 1, blocking(rollout_fn(env), state0, key))
+    add("reset", 1, blocking(jax.jit(jax.vmap(env.reset)), jax.random.split(key, B)))
+
+    # -- networks, GAE, update, curriculum on stand-in data of the iteration's shapes -----------
+    k_obs, k_r, k_d, k_u = jax.random.split(key, 4)
+    obs = jax.random.normal(k_obs, (U, B, env.observation_size))
+
+    @jax.jit
+    def policy(params, obs, key):
+        return jax.lax.scan(lambda c, xs: (c, sample_action(nets, params, xs[0], xs[1])), 0,
+                            (obs, jax.random.split(key, U)))[1]
+
+    add("policy", 1, blocking(policy, params, obs, key))
+    add("value", 2, blocking(jax.jit(nets.value_fn), params, obs))
+
+    reward = jax.random.normal(k_r, (U, B))
+    value = jax.random.normal(k_r, (U, B))
+    done = (jax.random.uniform(k_d, (U, B)) < 0.01).astype(jnp.float32)
+    truncation = done * (jax.random.uniform(k_u, (U, B)) < 0.2)
+    add("gae", 1, blocking(jax.jit(lambda *xs: compute_gae(*xs, cfg.gamma, cfg.gae_lambda)),
+                           reward, value, value, done, truncation))
+
+    # The update exactly as train/step.py runs it: per epoch a permutation, then a scan of
+    # minibatch gradient steps.
+    def sgd_epoch(carry, _):
+        params, opt_state, key, batch = carry
+        key, k_perm = jax.random.split(key)
+        perm = jax.random.permutation(k_perm, n)
+        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), batch)
+
+        def sgd_step(c, mb):
+            p, o = c
+            (_, parts), grads = jax.value_and_grad(ppo_loss, has_aux=True)(
+                p, nets, mb, clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
+                normalize_advantage=cfg.normalize_advantage)
+            updates, o = optimizer.update(grads, o, p)
+            return (optax.apply_updates(p, updates), o), (parts, optax.global_norm(grads))
+
+        (params, opt_state), losses = jax.lax.scan(sgd_step, (params, opt_state), shuffled)
+        return (params, opt_state, key, batch), losses
+
+    @jax.jit
+    def update(params, opt_state, key, batch):
+        return jax.lax.scan(sgd_epoch, (params, opt_state, key, batch), None, length=cfg.update_epochs)[0][:2]
+
+    flat = obs.reshape(n, -1)
+    batch = Batch(obs=flat, u=jax.random.normal(k_u, (n, env.action_size)), log_prob=jax.random.normal(k_r, (n,)),
+                  advantage=reward.reshape(n), target=value.reshape(n))
+    add("ppo update", 1, blocking(update, params, ts.opt_state, key, batch))
+
+    table = env.table
+    success = done > 0
+    stage = jnp.zeros((U, B), jnp.int32)
+
+    @jax.jit
+    def curriculum(cur, done, success, stage):
+        return jax.lax.scan(lambda c, xs: (update_curriculum(c, table, xs[0] > 0, xs[1], episode_stage=xs[2]), None),
+                            cur, (done, success, stage))[0]
+
+    add("curriculum", 1, blocking(curriculum, ts.curriculum, done, success, stage))
+
+    # -- the whole fused iteration ------------------------------------------------------------
+    chunk = make_train_chunk(cfg, env, iterations=args.chunk)
+    holder = {"ts": ts}  # last user of ts: the chunk donates it
+
+    def fused():
+        holder["ts"], metrics = chunk(holder["ts"])
+        jax.block_until_ready(metrics)
+
+    first, ms = _median_ms(fused, args.repeats)
+    whole = ms / args.chunk
+    print(f"  {'fused':<12} {whole:10.3f} ms per iteration (first call {first:.1f} s)", flush=True)
+    if args.trace:
+        with jax.profiler.trace(args.trace):
+            fused()
+        print(f"trace of one {args.chunk}-iteration chunk in {args.trace} (tensorboard --logdir {args.trace})")
+
+    for r in rows:
+        r["share"] = f"{100 * r['ms_per_iter'] / whole:.1f}%"
+    parts = ("physics", "env logic", "policy", "value", "gae", "ppo update", "curriculum")
+    summed = sum(r["ms_per_iter"] for r in rows if r["part"] in parts)
+    rows.append({"part": "sum of parts", "ms_per_iter": summed, "share": f"{100 * summed / whole:.1f}%",
+                 "calls_per_iter": None, "ms_per_call": None, "first_call_s": None})
+    rows.append({"part": "fused iteration", "calls_per_iter": 1, "ms_per_call": whole, "ms_per_iter": whole,
+                 "share": "100%", "first_call_s": first})
+    info = device_info()
+    print(f"\none training iteration = {B:,} envs x {U} steps = {n:,} env steps, then "
+          f"{cfg.update_epochs} epochs x {cfg.num_minibatches} minibatches of {cfg.minibatch_size:,}; "
+          f"hidden {cfg.hidden}")
+    print(f"{info['device']} ({info['backend']}), jax {info['jax']}, mujoco {info['mujoco']}; "
+          f"median of {args.repeats} calls; fused: {n / (whole / 1e3):,.0f} env steps/s")
+    _print(rows)
+    print("sum of parts = physics + env logic + policy + 2 x value + gae + ppo update + curriculum "
+          "(env step and reset are checks: env step ~ physics + env logic; reset is inside env logic)")
+    write_json(args.json, {"bench": "profile_step", "info": info, "args": vars(args),
+                           "config": cfg.to_json(), "rows": rows})
+
+
+def _print(rows: list[dict]) -> None:
+    shown = [{"part": r["part"], "x per iter": r["calls_per_iter"],
+              "ms per call": None if r["ms_per_call"] is None else f"{r['ms_per_call']:.3f}",
+              "ms per iter": f"{r['ms_per_iter']:.3f}", "share": r["share"]} for r in rows]
+    print_table(shown, ["part", "x per iter", "ms per call", "ms per iter", "share"])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Launch to first training iteration of `python -m icarus_jax.train`, cold and warm cache.
+
+    python -m bench.startup                       # smoke preset, CPU-sized
+    python -m bench.startup --preset default --runs cold warm nocache
+
+Each run is a fresh `python` process running the train CLI's own `main()`, with a few of its
+functions wrapped to print a timestamp when they return: imports done, config resolved, env
+built, state initialized (`init_train_state`, blocked on), chunk built, first chunk compiled
+(the first `chunk(ts)` call returned: traced, compiled, dispatched) and first chunk done
+(its results ready). The process stops there unless `--full`. Runs share one fresh compilation
+cache directory (`ICARUS_JAX_CACHE`): "cold" starts it empty, "warm" reuses what cold left,
+"nocache" runs with `ICARUS_JAX_NO_COMPILE_CACHE=1`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from bench.common import print_table, write_json
+
+MARK = "@@startup "
+EVENTS = ["python up", "imports done", "config resolved", "env built", "state initialized", "chunk built",
+          "first chunk compiled", "first chunk done", "exit"]
+
+# Runs inside the child: the CLI's main() with timestamps at the stage boundaries.
+CHILD = r'''
+import json, os, sys, time
+def mark(event):
+    print("@@startup " + json.dumps({"event": event, "t": time.time()}), flush=True)
+mark("python up")
+from icarus_jax.runtime import configure
+configure()
+import jax
+from icarus_jax.train import cli, loop
+mark("imports done")
+
+def after(module, name, event, block=False):
+    inner = getattr(module, name)
+    def wrapped(*a, **k):
+        out = inner(*a, **k)
+        if block:
+            jax.block_until_ready(out)
+        mark(event)
+        return out
+    setattr(module, name, wrapped)
+
+after(cli, "config_from_args", "config resolved")
+after(loop, "env_for", "env built")
+after(loop, "init_train_state", "state initialized", block=True)
+make_chunk = loop.make_train_chunk
+def make_train_chunk(*a, **k):
+    chunk = make_chunk(*a, **k)
+    mark("chunk built")
+    calls = [0]
+    def timed(ts):
+        out = chunk(ts)
+        if calls[0] == 0:
+            mark("first chunk compiled")
+            jax.block_until_ready(out)
+            mark("first chunk done")
+            if not FULL:
+                os._exit(0)
+        calls[0] += 1
+        return out
+    return timed
+loop.make_train_chunk = make_train_chunk
+FULL = os.environ.get("STARTUP_FULL") == "1"
+code = cli.main(sys.argv[1:])
+mark("exit")
+sys.exit(code)
+'''
+
+
+def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("ICARUS_JAX_NO_COMPILE_CACHE", "JAX_COMPILATION_CACHE_DIR")}
+    env["ICARUS_JAX_CACHE"] = str(cache_dir)
+    env["STARTUP_FULL"] = "1" if full else "0"
+    if label == "nocache":
+        env["ICARUS_JAX_NO_COMPILE_CACHE"] = "1"
+    out_dir = tempfile.mkdtemp(prefix=f"startup-{label}-")
+    launch = time.time()
+    proc = subprocess.run([sys.executable, "-c", CHILD, *cli_args, "--out", os.path.join(out_dir, "run"), "--no-progress"],
+                          env=env, capture_output=True, text=True, cwd=os.getcwd())
+    end = time.time()
+    times = {"launch": launch}
+    for line in proc.stdout.splitlines():
+        if line.startswith(MARK):
+            ev = json.loads(line[len(MARK):])
+            times[ev["event"]] = ev["t"]
+    if proc.returncode != 0:
+        sys.stderr.write(proc.stdout[-3000:] + proc.stderr[-3000:])
+        raise SystemExit(f"{label} run failed (exit {proc.returncode})")
+    times.setdefault("exit", end)
+    return {"label": label, "since_launch_s": {k: v - launch for k, v in times.items() if k != "launch"},
+            "wall_s": end - launch, "cache_files": sum(1 for _ in cache_dir.rglob("*") if _.is_file())}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="smoke")
+    p.add_argument("--runs", nargs="+", default=["cold", "warm"], choices=("cold", "warm", "nocache"))
+    p.add_argument("--full", action="store_true", help="let each run train to the end")
+    p.add_argument("--json", default=None)
+    p.add_argument("extra", nargs="*", help="more train CLI flags (after --), e.g. -- --num-envs 128")
+    args = p.parse_args()
+    cli_args = ["--preset", args.preset, *args.extra]
+    cache_dir = Path(tempfile.mkdtemp(prefix="startup-cache-"))
+    results = []
+    for label in args.runs:
+        r = run_once(label, cli_args, cache_dir, args.full)
+        results.append(r)
+        print(f"{label}: {r['wall_s']:.1f} s, cache holds {r['cache_files']} files", flush=True)
+    rows = []
+    for ev in EVENTS:
+        row = {"stage done": ev}
+        for r in results:
+            t = r["since_launch_s"].get(ev)
+            row[f"{r['label']} s"] = None if t is None else f"{t:.2f}"
+        rows.append(row)
+    # Stage durations: the time each stage itself took (from the previous mark).
+    for r in results:
+        prev = 0.0
+        for row, ev in zip(rows, EVENTS):
+            t = r["since_launch_s"].get(ev)
+            row[f"{r['label']} +s"] = None if t is None else f"{t - prev:.2f}"
+            prev = t if t is not None else prev
+    print(f"\nlaunch to first training iteration: python -m icarus_jax.train {' '.join(cli_args)} "
+          f"(seconds since launch, and +s for the stage itself)")
+    cols = ["stage done"] + [f"{r['label']} s" for r in results] + [f"{r['label']} +s" for r in results]
+    print_table(rows, cols)
+    from bench.common import device_info
+    write_json(args.json, {"bench": "startup", "info": device_info(), "args": vars(args), "runs": results})
+
+
+if __name__ == "__main__":
+    main()
