@@ -303,7 +303,7 @@ def test_collision_radius_is_the_rotor_tips_reach():
     # the farthest reach in the rotor plane is the radius; out of it, the discs' 1.9 cm height
     # adds under 2 mm.
     params = DroneParams()
-    model = mj_model(params, visual=True)
+    model = mj_model(params, render=True)
     body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "drone")
     points = []
     angles = np.linspace(0.0, 2 * np.pi, 721)
