@@ -9,11 +9,13 @@ repeated calls after a warm-up call (compile excluded), and compared with the wh
 iteration (train/step.py's chunk). The parts:
 
   physics        `Drone.control_step` (its 4 physics substeps) vmapped over the envs, x unroll
-  env logic      `env.step` with the physics replaced by a no-op: motor/wind bookkeeping, gate
-                 events, rewards, observation and the auto-reset, x unroll
-  env step       the whole `env.step` (physics + env logic), x unroll: a check on the two above
-  reset          one `env.reset` of every env (new course, wind, dynamics, observation); shown
-                 per call: inside today's `env.step` it is also part of "env logic"
+  env logic      the training batch's step (envs/wrappers.py AutoResetWrapper) with the physics
+                 replaced by a no-op: motor/wind bookkeeping, gate events, rewards, observation
+                 and the pool auto-reset, x unroll (plus the iteration's one pool refresh)
+  env step       the whole batch step (physics + env logic), x unroll: a check on the two above
+  pool refresh   the once-per-iteration draw of the reset pool (num_envs / 4 new starts)
+  reset          one `env.reset` of every env (new course, wind, dynamics, observation): what
+                 the old env built at every step for every env; shown for comparison
   policy         policy MLP forward + Gaussian sampling + log-prob, x unroll
   value          value MLP forward on unroll x envs observations; the step does it twice
                  (rollout values and the bootstrap values of the final observations)
@@ -83,7 +85,7 @@ def main() -> None:
     from icarus_jax.train.loop import env_for
     from icarus_jax.train.losses import Batch, ppo_loss
     from icarus_jax.train.networks import sample_action
-    from icarus_jax.train.step import build, init_train_state, make_train_chunk
+    from icarus_jax.train.step import batch_env, build, init_train_state, make_train_chunk
 
     base = PRESETS[args.preset]
     overrides = {k: v for k, v in dict(num_envs=args.envs, unroll_length=args.unroll,
@@ -131,17 +133,21 @@ def main() -> None:
 
     # -- env logic without physics, and the whole env step ------------------------------------
     def rollout_fn(e):
-        step = jax.vmap(e.step)
+        # The training batch: the pool auto-reset, its pool redrawn once per iteration.
+        batch = batch_env(cfg, e)
 
         @jax.jit
         def run(s, key):
-            return jax.lax.scan(lambda s, k: (step(s, random_actions(k)), None), s, jax.random.split(key, U))[0]
+            s = batch.refresh(s, 0, 0.0)
+            return jax.lax.scan(lambda s, k: (batch.step(s, random_actions(k)), None), s, jax.random.split(key, U))[0]
         return run
 
     bare = env_for(cfg)
     bare.drone.control_step = lambda data, thrust, action, wind, scale: (data, thrust)
     add("env logic", 1, blocking(rollout_fn(bare), state0, key))
     add("env step", 1, blocking(rollout_fn(env), state0, key))
+    train_batch = batch_env(cfg, env)
+    add("pool refresh", 1, blocking(jax.jit(lambda s: train_batch.refresh(s, 0, 0.0)), state0))
     add("reset", 1, blocking(jax.jit(jax.vmap(env.reset)), jax.random.split(key, B)))
 
     # -- networks, GAE, update, curriculum on stand-in data of the iteration's shapes -----------
