@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# One device call's worth of GPU measurements (issue 13): env vs the bare-MJX reference, the
+# per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
+# env in the same process, start-up cold/warm, then the default command. Writes logs and JSON
+# under $OUT/r and tars them into $OUT/results.tgz. Usage (from the repo root, wheels in .whl):
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default
+set -u
+export PYTHONUNBUFFERED=1
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl && export PYTHONPATH=$PWD/.site || exit 1
+python3 -m pip install -q --no-index --no-deps --no-build-isolation --target .site . || exit 1
+R=${OUT:-/tmp/out}/r; mkdir -p "$R"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$R/gpu.txt"
+python3 -c "import jax, mujoco, sys; print(jax.__version__, mujoco.__version__, sys.version)" | tee -a "$R/gpu.txt"
+parts=${*:-env profile train brax startup default}
+t0=$(date +%s)
+run() { local name=$1; shift; echo "=== $name $(($(date +%s) - t0)) s"; timeout "$TMO" "$@" > "$R/$name.log" 2>&1; echo "rc=$?" >> "$R/$name.log"; tail -25 "$R/$name.log"; }
+for part in $parts; do case $part in
+  env) TMO=150 run env python3 -m bench.env_throughput --batch 8192 65536 --steps 50 --repeats 5 --policy --reference --json "$R/env.json";;
+  profile) TMO=120 run profile python3 -m bench.profile_step --envs 8192 --json "$R/profile.json";;
+  train) TMO=120 run train python3 -m bench.train_throughput --envs 8192 32768 --chunk 2 --repeats 3 --json "$R/train.json";;
+  brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;
+  startup) TMO=150 run startup python3 -m bench.startup --preset default --runs cold warm --json "$R/startup.json";;
+  default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;
+esac; done
+rm -rf "$R"/default_run/checkpoints "$R"/default_run/tb
+tar czf "${OUT:-/tmp/out}/results.tgz" -C "$R/.." r
+echo "total $(($(date +%s) - t0)) s"
