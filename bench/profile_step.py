@@ -11,7 +11,7 @@ iteration (train/step.py's chunk). The parts:
   physics        `Drone.control_step` (its 4 physics substeps) vmapped over the envs, x unroll
   env logic      `env.step` with the physics replaced by a no-op: motor/wind bookkeeping, gate
                  events, rewards, observation and the auto-reset, x unroll
-  env step       the whole `env.step` (physics + env logic), x unroll: a check on the two above
+  env step       (with --env-step) the whole `env.step`, x unroll: a check on the two above
   reset          one `env.reset` of every env (new course, wind, dynamics, observation); shown
                  per call: inside today's `env.step` it is also part of "env logic"
   policy         policy MLP forward + Gaussian sampling + log-prob, x unroll
@@ -21,7 +21,10 @@ iteration (train/step.py's chunk). The parts:
   ppo update     all epochs x minibatches of the PPO update on a fixed batch
   curriculum     the curriculum scan over the iteration's (unroll, envs) episode outcomes
 
-"share" is each part's time per iteration over the fused iteration's. The parts run apart lose
+"share" is each part's time per iteration over the fused iteration's. `--clock cpu` times by
+this process's CPU time instead of wall time: steadier on a CPU shared with other work (on a
+GPU keep wall time). Compiled programs go to the persistent compilation cache
+(icarus_jax.runtime), so a second run starts much faster. The parts run apart lose
 the fusion and overlap the fused program has, so they need not add up to exactly 100%.
 """
 
@@ -47,31 +50,42 @@ def _args() -> argparse.Namespace:
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden widths (default: the preset's)")
     p.add_argument("--chunk", type=int, default=2, help="iterations per fused call timed")
     p.add_argument("--repeats", type=int, default=5, help="timed calls per part (median)")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="wall time, or this process's CPU time (steadier on a shared CPU)")
+    p.add_argument("--env-step", action="store_true", help="also time the whole env.step (one more env compile)")
     p.add_argument("--trace", metavar="DIR", help="write a jax.profiler trace of one fused chunk (TensorBoard)")
     p.add_argument("--xla-dump", metavar="DIR", help="dump the fused chunk's HLO (XLA_FLAGS=--xla_dump_to)")
     p.add_argument("--json", default=None)
     return p.parse_args()
 
 
+CLOCK: Callable[[], float] = time.perf_counter
+
+
 def _median_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
-    """(first call s, i.e. compile + run; median ms of the next `repeats` calls). `fn` blocks."""
+    """(first call s, i.e. compile + run, wall; median ms of the next `repeats` calls). `fn` blocks."""
     t0 = time.perf_counter()
     fn()
     first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(CLOCK() - t0)
     return first, 1e3 * statistics.median(times)
 
 
 def main() -> None:
+    global CLOCK
     args = _args()
+    if args.clock == "cpu":
+        CLOCK = time.process_time
     if args.xla_dump:
         # Before the backend starts; only the fused chunk's module ("jit_chunk").
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    f" --xla_dump_to={args.xla_dump} --xla_dump_hlo_module_re=.*jit_chunk.*").strip()
+    from icarus_jax.runtime import configure
+    configure()
     import jax
     import jax.numpy as jnp
     import optax
@@ -141,7 +155,8 @@ def main() -> None:
     bare = env_for(cfg)
     bare.drone.control_step = lambda data, thrust, action, wind, scale: (data, thrust)
     add("env logic", 1, blocking(rollout_fn(bare), state0, key))
-    add("env step", 1, blocking(rollout_fn(env), state0, key))
+    if args.env_step:
+        add("env step", 1, blocking(rollout_fn(env), state0, key))
     add("reset", 1, blocking(jax.jit(jax.vmap(env.reset)), jax.random.split(key, B)))
 
     # -- networks, GAE, update, curriculum on stand-in data of the iteration's shapes -----------
@@ -231,7 +246,7 @@ def main() -> None:
           f"{cfg.update_epochs} epochs x {cfg.num_minibatches} minibatches of {cfg.minibatch_size:,}; "
           f"hidden {cfg.hidden}")
     print(f"{info['device']} ({info['backend']}), jax {info['jax']}, mujoco {info['mujoco']}; "
-          f"median of {args.repeats} calls; fused: {n / (whole / 1e3):,.0f} env steps/s")
+          f"median of {args.repeats} calls, {args.clock} clock; fused: {n / (whole / 1e3):,.0f} env steps/s")
     _print(rows)
     print("sum of parts = physics + env logic + policy + 2 x value + gae + ppo update + curriculum "
           "(env step and reset are checks: env step ~ physics + env logic; reset is inside env logic)")
