@@ -1,5 +1,7 @@
-"""The thin host loop: compiled chunks of training, and between them progress, logs,
-checkpoints, periodic Track Alpha evaluation, and a clean stop on SIGINT/SIGTERM."""
+"""The thin host loop: compiled chunks of training, and between them the callbacks (progress,
+logs, checkpoints, best/; see train/hooks.py), periodic Track Alpha evaluation compiled ahead of
+time, and a clean stop on SIGINT/SIGTERM. `run_chunks` drives one run or a seed sweep
+(train/sweep.py) alike."""
 
 from __future__ import annotations
 
@@ -17,11 +19,11 @@ from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer, save_policy
 from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, ConfigError, TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.stages import STAGE_SETS
-from icarus_jax.eval.selection import selection_key
-from icarus_jax.progress import MetricsLog, ProgressBar, rewind_metrics
+from icarus_jax.progress import ProgressBar, rewind_metrics
 from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
 from icarus_jax.runlock import RunLock
-from icarus_jax.train.networks import make_networks, make_policy_fn
+from icarus_jax.train.evaluator import PeriodicEvaluator
+from icarus_jax.train.hooks import Callback, chunk_metrics, close_all, eval_document, standard_callbacks
 from icarus_jax.train.step import (
     TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
 
@@ -67,22 +69,13 @@ class _StopFlag:
             signal.signal(sig, old)
 
 
-def default_evaluator(config: TrainConfig) -> Callable[[Any], dict]:
-    """The periodic evaluation of a policy's parameters: the Track Alpha benchmark's results
-    document (for the logs) with, under "validation", the scores on episodes disjoint from it
-    that choose best/ (`icarus_jax.eval.selection`)."""
-    from icarus_jax.eval.selection import evaluate_for_selection
-    from icarus_jax.envs.observation import OBS_SIZE
-    nets, _ = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
-    policy_fn = make_policy_fn(nets)
-
-    def run(params) -> dict:
-        return evaluate_for_selection(policy_fn, params, episodes=config.eval_episodes,
-                                      action_mode=config.action_mode)
-
-    return run
+def default_evaluator(config: TrainConfig, n_seeds: int | None = None) -> PeriodicEvaluator:
+    """Track Alpha evaluation of a policy's parameters (all episodes in one compiled call, compiled
+    ahead of time; every seed of a sweep in the same call with `n_seeds`)."""
+    return PeriodicEvaluator(config, n_seeds=n_seeds)
 
 
+# -- the run folder: config.json, resume overrides, the lock, disk errors -------------------------
 def resume_changes(config: TrainConfig, overrides: dict[str, Any]) -> dict[str, list]:
     """{field: [old, new]} of the overrides that change the run's config; ConfigError naming the
     first flag that a resume cannot honour (config.RESUME_FIXED says why)."""
@@ -100,7 +93,7 @@ def resume_changes(config: TrainConfig, overrides: dict[str, Any]) -> dict[str, 
     return changes
 
 
-def _read_run_config(config_path: Path) -> tuple[TrainConfig, list]:
+def read_run_config(config_path: Path) -> tuple[TrainConfig, list]:
     """A run's config.json: the config and its history of resume overrides."""
     doc = read_json(config_path)
     history = doc.pop(OVERRIDE_HISTORY, [])
@@ -110,120 +103,164 @@ def _read_run_config(config_path: Path) -> tuple[TrainConfig, list]:
         raise RunFileError(f"{config_path}: not a valid run config ({err})") from None
 
 
-def _write_run_config(config_path: Path, config: TrainConfig, history: list) -> None:
+def write_run_config(config_path: Path, config: TrainConfig, history: list) -> None:
     write_json(config_path, {**config.to_json(), **({OVERRIDE_HISTORY: history} if history else {})})
 
 
+def guarded(run_dir: Path, log: Callable[[str], None], body: Callable[[contextlib.ExitStack, list], Any]) -> Any:
+    """`body(cleanup, checkpointers)` with the run locked for this process (runlock); a write that
+    fails for the disk's sake becomes one DiskError saying which checkpoints are kept."""
+    checkpointers: list[TrainCheckpointer] = []
+    try:
+        with RunLock(run_dir, log=log), contextlib.ExitStack() as cleanup:
+            return body(cleanup, checkpointers)
+    except OSError as err:
+        why = disk_error(err)
+        if why is None:
+            raise
+        kept = "; ".join(c.kept() for c in checkpointers) or "the run folder was not changed"
+        raise DiskError(f"writing {err.filename or run_dir} failed: {why}; {kept}") from None
+
+
+def open_run(config: TrainConfig, run_dir: Path, resume: bool, overrides: dict[str, Any],
+             log: Callable[[str], None]) -> tuple[TrainConfig, list, dict]:
+    """(config, override history, changes): read on resume (the overrides checked before any
+    work, so a refused flag costs nothing), else validated and written with an empty history."""
+    config_path = run_dir / "config.json"
+    if resume:
+        if not config_path.is_file():
+            raise RunError(f"--resume {run_dir}: no run there (config.json missing)")
+        config, history = read_run_config(config_path)
+        return config, history, resume_changes(config, overrides)
+    if config_path.exists():
+        raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
+    config.validate()
+    write_run_config(config_path, config, [])
+    _, note = rewind_metrics(run_dir, 0)  # a killed earlier start's lines, if any
+    if note:
+        log(note)
+    return config, [], {}
+
+
+def resume_state(checkpointer: TrainCheckpointer, ts: TrainState, config: TrainConfig, run_dir: Path,
+                 history: list, changes: dict, overrides: dict, log: Callable[[str], None],
+                 iteration: int | None = None) -> tuple[TrainState, TrainConfig, float]:
+    """(state, config, wall offset) of a resumed run: its newest intact checkpoint (or
+    `iteration`), the overrides applied and recorded, metrics.jsonl rewound to the checkpoint."""
+    try:
+        ts, it = checkpointer.restore(ts, iteration, set_aside_broken=True)
+    except NoCheckpoint:
+        it = 0
+        log(f"no checkpoint in {run_dir} yet: starting from iteration 0")
+    else:
+        ts = unalias(ts)
+        log(f"resumed {run_dir} at iteration {it} ({int(ts.env_steps):,} env steps)")
+    if changes:
+        config = dataclasses.replace(config, **{k: new for k, (_, new) in changes.items()})
+        if config.total_steps < float(ts.env_steps):
+            raise ConfigError(f"--total-steps {config.total_steps}: the run has already done "
+                              f"{float(ts.env_steps):,.0f} env steps")
+        history.append({"at_iteration": int(it), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "changes": changes})
+        write_run_config(run_dir / "config.json", config, history)
+        checkpointer.keep = config.keep_checkpoints
+        log("resume overrides (recorded in config.json): "
+            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()))
+    same = sorted(set(overrides) - set(changes))
+    if same:
+        log(f"already the run's value: {', '.join(f'{k}={overrides[k]!r}' for k in same)}")
+    kept, note = rewind_metrics(run_dir, it)
+    if note:
+        log(note)
+    return ts, config, float(kept[-1].get("wall_s", 0.0)) if kept else 0.0
+
+
+def total_chunks(config: TrainConfig) -> int:
+    return -(-config.num_iterations // config.iterations_per_chunk)  # whole chunks: one compiled shape
+
+
+# -- one run ------------------------------------------------------------------------------------
 def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, overrides: dict | None = None,
           show_progress: bool = True, evaluator: Callable[[Any], dict] | None = None,
-          log: Callable[[str], None] = print) -> dict:
+          callbacks: list[Callback] | None = None, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) training into `run_dir`; returns the results written to results.json.
 
-    The run is locked for this process (runlock). On resume, `overrides` ({field: value}) change
-    the fields a resume may change and are recorded in config.json. A write that fails for the
-    disk's sake raises DiskError, keeping the last good checkpoint."""
+    `callbacks`: extra `callback(env_steps, metrics, eval_result)` called after every compiled
+    chunk, after the run's own (train/hooks.py). The run is locked for this process (runlock).
+    On resume, `overrides` ({field: value}) change the fields a resume may change and are
+    recorded in config.json. A write that fails for the disk's sake raises DiskError, keeping the
+    last good checkpoint."""
     run_dir = Path(run_dir)
     if resume and not (run_dir / "config.json").is_file():
         raise RunError(f"--resume {run_dir}: no run there (config.json missing)")
     if overrides and not resume:
         raise RunError("overrides apply to a resumed run only")
-    checkpointer = None
-    try:
-        with RunLock(run_dir, log=log), contextlib.ExitStack() as cleanup:
-            checkpointer = TrainCheckpointer(run_dir, keep=config.keep_checkpoints, log=log)
-            return _train_locked(config, run_dir, checkpointer, cleanup, resume, overrides or {},
-                                 show_progress, evaluator, log)
-    except OSError as err:
-        why = disk_error(err)
-        if why is None:
-            raise
-        kept = checkpointer.kept() if checkpointer is not None else "the run folder was not changed"
-        raise DiskError(f"writing {err.filename or run_dir} failed: {why}; {kept}") from None
+
+    def body(cleanup, checkpointers):
+        return _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides or {},
+                             show_progress, evaluator, callbacks, log)
+
+    return guarded(run_dir, log, body)
 
 
-def _close_quietly(log_file: MetricsLog) -> None:
-    try:
-        log_file.close()
-    except (OSError, ValueError):  # closed already, or a full disk fails the last flush too
-        pass
-
-
-def _train_locked(config, run_dir, checkpointer, cleanup, resume, overrides, show_progress, evaluator,
-                  log) -> dict:
-    config_path = run_dir / "config.json"
-    history: list = []
-    changes: dict[str, list] = {}
-    if resume:
-        config, history = _read_run_config(config_path)
-        changes = resume_changes(config, overrides)  # before any work: a refused flag costs nothing
-    else:
-        if config_path.exists():
-            raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
-        config.validate()
-        _write_run_config(config_path, config, history)
-        _, note = rewind_metrics(run_dir, 0)  # a killed earlier start's lines, if any
-        if note:
-            log(note)
+def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, show_progress, evaluator,
+                  callbacks, log) -> dict:
+    checkpointer = TrainCheckpointer(run_dir, keep=config.keep_checkpoints, log=log)
+    checkpointers.append(checkpointer)
+    config, history, changes = open_run(config, run_dir, resume, overrides, log)
     checkpointer.keep = config.keep_checkpoints
-
-    env = env_for(config)
-    ts = init_train_state(config, env)
+    ts = init_train_state(config, env_for(config))
     wall_offset = 0.0
     if resume:
-        try:
-            ts, it = checkpointer.restore(ts, set_aside_broken=True)
-        except NoCheckpoint:
-            it = 0
-            log(f"no checkpoint in {run_dir} yet: starting from iteration 0")
-        else:
-            ts = unalias(ts)
-            log(f"resumed {run_dir} at iteration {it} ({int(ts.env_steps):,} env steps)")
-        if changes:
-            config = dataclasses.replace(config, **{k: new for k, (_, new) in changes.items()})
-            if config.total_steps < float(ts.env_steps):
-                raise ConfigError(f"--total-steps {config.total_steps}: the run has already done "
-                                  f"{float(ts.env_steps):,.0f} env steps")
-            history.append({"at_iteration": int(it), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                            "changes": changes})
-            _write_run_config(config_path, config, history)
-            checkpointer.keep = config.keep_checkpoints
-            log("resume overrides (recorded in config.json): "
-                + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()))
-            if "max_episode_steps" in changes:
-                env = env_for(config)
-        same = sorted(set(overrides) - set(changes))
-        if same:
-            log(f"already the run's value: {', '.join(f'{k}={overrides[k]!r}' for k in same)}")
-        kept, note = rewind_metrics(run_dir, it)
-        if note:
-            log(note)
-        wall_offset = float(kept[-1].get("wall_s", 0.0)) if kept else 0.0
-
-    chunk_len = config.iterations_per_chunk
-    n_chunks = -(-config.num_iterations // chunk_len)  # whole chunks: one compiled shape
-    total_iterations = n_chunks * chunk_len
-    total_steps = total_iterations * config.steps_per_iteration
-
+        ts, config, wall_offset = resume_state(checkpointer, ts, config, run_dir, history, changes,
+                                               overrides, log)
+    env = env_for(config)
     if evaluator is None and config.eval_every_chunks > 0:
         evaluator = default_evaluator(config)
     mesh = make_mesh(config.devices)
     ts = shard_train_state(ts, mesh)
     chunk = make_train_chunk(config, env, mesh=mesh, template=ts)
-    metrics_log = MetricsLog(run_dir)
-    cleanup.callback(_close_quietly, metrics_log)
+    bar = (ProgressBar(total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration,
+                       start_steps=int(ts.env_steps)) if show_progress else None)
+    hooks, keeper = standard_callbacks(config, run_dir, checkpointer, bar)
+    hooks += list(callbacks or [])
+    cleanup.callback(close_all, hooks)  # also when training fails: every callback closed once
     start_iteration = int(ts.iteration)
-    bar = ProgressBar(total_steps, start_steps=int(ts.env_steps)) if show_progress else None
-    best_key, best_kpis, last_eval = None, None, None
-    best_file = run_dir / "best" / "eval.json"
-    if best_file.is_file():
-        best_doc = read_json(best_file)
-        best_kpis = best_doc.get("kpis")
-        best_key = selection_key(best_doc) if best_kpis else None
+    ts, run = run_chunks(config, chunk, ts, evaluator, [hooks], [run_dir], sweep=False, wall_offset=wall_offset)
+    close_all(hooks)
+    results = finish_run(config, run_dir, ts, run, start_iteration, keeper, log)
+    if run["stopped_by"]:
+        log(f"stopped by {run['stopped_by']} at iteration {int(ts.iteration)}; checkpoint saved in "
+            f"{run_dir / 'checkpoints'}. Resume with: python -m icarus_jax.train --resume {run_dir}")
+    return results
 
+
+# -- the loop, for one run or a sweep -------------------------------------------------------------
+class _HostCopy:
+    """The sweep's state fetched to the host once per chunk, on first use, sliced per seed."""
+
+    def __init__(self, ts: TrainState):
+        self.ts, self._host = ts, None
+
+    def seed(self, k: int) -> TrainState:
+        if self._host is None:
+            self._host = jax.device_get(self.ts)
+        return jax.tree_util.tree_map(lambda x: x[k], self._host)
+
+
+def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_run: list[list],
+               run_dirs: list[Path], *, sweep: bool, seeds: list[int] | None = None,
+               wall_offset: float = 0.0) -> tuple[TrainState, dict]:
+    """Train chunk after chunk until the config's total, calling each run's callbacks after each
+    (in a sweep, run k is seed k of the state's leading axis). Returns the state and what the
+    results need (wall time, compile time, stop signal)."""
+    chunk_len = config.iterations_per_chunk
+    n_chunks = total_chunks(config)
     t_start = time.monotonic()
-    compile_s = None
-    stopped_by = None
-    chunks_done = start_iteration // chunk_len
+    compile_s, stopped_by = None, None
+    chunks_done = int(np.min(np.asarray(ts.iteration))) // chunk_len
+    compile_ahead = getattr(evaluator, "compile_async", None)
+    if compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks:
+        compile_ahead(ts.params)  # compiles while the first chunk compiles and runs
     with _StopFlag() as stop:
         while chunks_done < n_chunks:
             t0 = time.monotonic()
@@ -231,68 +268,68 @@ def _train_locked(config, run_dir, checkpointer, cleanup, resume, overrides, sho
             metrics = jax.device_get(metrics)
             if compile_s is None:
                 compile_s = time.monotonic() - t0
-            healthy = np.asarray(metrics["health/finite"])
-            if not np.all(healthy > 0):
-                bad = chunks_done * chunk_len + int(np.argmin(healthy)) + 1
-                metrics_log.close()
-                raise TrainingDiverged(
-                    f"non-finite loss or parameters in the chunk ending at iteration {bad}; the last good "
-                    f"checkpoint (iteration {checkpointer.latest()}) is kept in {checkpointer.directory}")
+                if compile_ahead is not None:
+                    evaluator.wait()  # no compile inside the loop after the first chunk
+            _check_health(metrics, chunks_done, chunk_len, hooks_per_run, run_dirs, sweep)
             ts = new_ts
             chunks_done += 1
-            it_end = int(ts.iteration)
-            steps_end = float(ts.env_steps)
-            wall = time.monotonic() - t_start
-            for i in range(chunk_len):
-                record = {k: float(np.asarray(v)[i]) for k, v in metrics.items()}
-                record["iteration"] = it_end - chunk_len + i + 1
-                record["env_steps"] = steps_end - (chunk_len - 1 - i) * config.steps_per_iteration
-                record["wall_s"] = wall_offset + wall
-                metrics_log.write(record)
-            metrics_log.flush()
-            last = {k: float(np.asarray(v)[-1]) for k, v in metrics.items()}
-            if bar:
-                bar.update(steps_end, last)
-
+            it_end = int(np.max(np.asarray(ts.iteration)))
+            steps_end = float(np.max(np.asarray(ts.env_steps)))
+            wall = wall_offset + time.monotonic() - t_start
             final = chunks_done == n_chunks
+            evals = None
             if evaluator is not None and config.eval_every_chunks and (
                     chunks_done % config.eval_every_chunks == 0 or final):
-                last_eval = _evaluate_and_keep_best(evaluator, ts, config, run_dir, it_end, steps_end, wall)
-                # best/ is ranked on validation episodes, never on the benchmark it is graded on.
-                k = selection_key(last_eval)
-                if best_key is None or k < best_key:
-                    best_key, best_kpis = k, last_eval["kpis"]
-                    validation = last_eval.get("validation")
-                    save_policy(run_dir / "best", ts.params, config,
-                                {"iteration": it_end, "env_steps": steps_end, "kpis": best_kpis,
-                                 "validation_kpis": validation["kpis"] if validation else None})
-                    write_json(run_dir / "best" / "eval.json", last_eval)
-                if bar:
-                    val = last_eval.get("validation")
-                    log(f"\n[eval] iteration {it_end}: grade {last_eval['kpis'].get('grade')} "
-                        f"completion {last_eval['kpis'].get('completion_rate', 0):.2f}"
-                        + (f"; validation {val['kpis']['grade'][0]} {val['kpis']['completion_rate']:.2f}"
-                           if val else ""))
-            if final or stop.signal is not None or chunks_done % config.checkpoint_every_chunks == 0:
-                checkpointer.save(it_end, ts)
+                evals = evaluator(ts.params)
+                evals = evals if sweep else [evals]
+            host = _HostCopy(ts) if sweep else None
+            for k, (hooks, run_dir) in enumerate(zip(hooks_per_run, run_dirs)):
+                run_metrics = jax.tree_util.tree_map(lambda x: x[k], metrics) if sweep else metrics
+                cfg = config if seeds is None else dataclasses.replace(config, seed=int(seeds[k]))
+                doc = None if evals is None else eval_document(evals[k], cfg, run_dir, it_end, steps_end, wall)
+                cm = chunk_metrics(
+                    run_metrics, iteration=it_end, env_steps=steps_end,
+                    steps_per_iteration=config.steps_per_iteration, wall_s=wall, chunk=chunks_done,
+                    final=final, stopping=stop.signal is not None,
+                    state_fn=(lambda k=k: host.seed(k)) if sweep else (lambda: ts),
+                    extra=None if seeds is None else {"seed": seeds[k]})
+                for hook in hooks:
+                    hook(steps_end, cm, doc)
             if stop.signal is not None and not final:
                 stopped_by = signal.Signals(stop.signal).name
                 break
-    if bar:
-        bar.close()
-    metrics_log.close()
-    checkpointer.close()
+    return ts, {"wall_s": time.monotonic() - t_start, "compile_and_first_chunk_s": compile_s,
+                "stopped_by": stopped_by}
+
+
+def _check_health(metrics: dict, chunks_done: int, chunk_len: int, hooks_per_run: list[list],
+                  run_dirs: list[Path], sweep: bool) -> None:
+    healthy = np.asarray(metrics["health/finite"]).reshape(len(run_dirs), -1)
+    if np.all(healthy > 0):
+        return
+    k, i = np.unravel_index(int(np.argmin(healthy)), healthy.shape)
+    bad = chunks_done * chunk_len + int(i) + 1
+    kept = [h.checkpointer.kept() for h in hooks_per_run[k] if hasattr(h, "checkpointer")]
+    where = f" of {run_dirs[k]}" if sweep else ""
+    raise TrainingDiverged(f"non-finite loss or parameters in the chunk ending at iteration {bad}{where}; "
+                           + (kept[0] if kept else f"checkpoints are in {run_dirs[k] / 'checkpoints'}"))
+
+
+def finish_run(config: TrainConfig, run_dir: Path, ts: TrainState, run: dict, start_iteration: int,
+               keeper, log: Callable[[str], None]) -> dict:
+    """The final policy, results.json and the learning curve of one run (`ts` unbatched)."""
     save_policy(run_dir / "policy", ts.params, config, {"iteration": int(ts.iteration),
                                                         "env_steps": float(ts.env_steps)})
-    wall = time.monotonic() - t_start
+    wall = run["wall_s"]
     results = {
         "version": RESULTS_VERSION, "config_hash": config_hash(config),
-        "status": "interrupted" if stopped_by else "finished", "stopped_by": stopped_by,
+        "status": "interrupted" if run["stopped_by"] else "finished", "stopped_by": run["stopped_by"],
         "iteration": int(ts.iteration), "env_steps": float(ts.env_steps),
-        "wall_s": wall, "compile_and_first_chunk_s": compile_s,
+        "wall_s": wall, "compile_and_first_chunk_s": run["compile_and_first_chunk_s"],
         "env_steps_per_s": (float(ts.env_steps) - start_iteration * config.steps_per_iteration) / max(wall, 1e-9),
         "curriculum_stage": int(ts.curriculum.stage), "promotions": int(ts.curriculum.promotions),
-        "last_eval": last_eval["kpis"] if last_eval else None, "best_eval": best_kpis,
+        "demotions": int(ts.curriculum.demotions),
+        "last_eval": keeper.last["kpis"] if keeper.last else None, "best_eval": keeper.best_kpis,
     }
     write_json(run_dir / "results.json", results)
     try:
@@ -300,20 +337,4 @@ def _train_locked(config, run_dir, checkpointer, cleanup, resume, overrides, sho
         plot_learning_curve(run_dir)
     except Exception as err:  # a plot must never lose a finished run
         log(f"learning-curve plot skipped: {err}")
-    if stopped_by:
-        log(f"stopped by {stopped_by} at iteration {int(ts.iteration)}; checkpoint saved in "
-            f"{run_dir / 'checkpoints'}. Resume with: python -m icarus_jax.train --resume {run_dir}")
     return results
-
-
-def _evaluate_and_keep_best(evaluator, ts: TrainState, config: TrainConfig, run_dir: Path,
-                            iteration: int, env_steps: float, wall: float) -> dict:
-    result = evaluator(ts.params)
-    doc = dict(result)
-    doc.update({"iteration": iteration, "env_steps": env_steps, "wall_s": wall,
-                "config_hash": config_hash(config), "checkpoint": str(run_dir / "checkpoints" / str(iteration))})
-    out = run_dir / "eval" / f"eval_{iteration:07d}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, doc)
-    return doc
-

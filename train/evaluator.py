@@ -1,0 +1,114 @@
+"""The periodic Track Alpha evaluation of a training run, compiled once per run and ahead of time.
+
+`PeriodicEvaluator` lowers and compiles the harness's rollouts from the parameters' shapes alone
+(`jax.jit(...).lower(...).compile()`), in a thread started before the first training chunk: XLA
+compiles release the GIL, so the evaluator compiles while the training step compiles and runs,
+and no evaluation ever compiles inside the loop. With `n_seeds`, one vmapped call scores every
+seed of a sweep.
+
+Each evaluation scores the Track Alpha benchmark (for the logs) and the validation sets of
+`icarus_jax.eval.selection` (Track Alpha from other seeds, reusing the benchmark's compiled
+rollout, and random last-stage courses), which alone choose best/.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from icarus_jax.config import TrainConfig
+from icarus_jax.eval.harness import MAX_STEPS, _rollout_fn, default_seed_base, make_eval_env, summarize
+from icarus_jax.eval.selection import SELECTION_RULE, pooled_kpis, validation_sets
+from icarus_jax.envs.observation import OBS_SIZE
+from icarus_jax.train.networks import make_networks, make_policy_fn
+
+
+def _abstract(tree):
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), tree)
+
+
+class PeriodicEvaluator:
+    """`evaluator(params) -> results document` (a list of them, one per seed, with `n_seeds`)."""
+
+    def __init__(self, config: TrainConfig, n_seeds: int | None = None, course: str = "track_alpha",
+                 max_steps: int = MAX_STEPS):
+        nets, _ = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
+        self.course, self.max_steps, self.action_mode = course, max_steps, config.action_mode
+        self.n_seeds = n_seeds
+        self.seed_base = default_seed_base(course)
+        self.episodes = config.eval_episodes
+        # (course, seed base) of every set scored each time: the benchmark, then validation.
+        self.sets = [(course, self.seed_base)] + [(v.course, v.seed_base) for v in validation_sets(self.episodes)]
+        self.envs, self._rollouts = {}, {}
+        for name in dict.fromkeys(c for c, _ in self.sets):
+            self.envs[name] = make_eval_env(name, max_steps, config.action_mode)
+            rollout = _rollout_fn(self.envs[name], make_policy_fn(nets), max_steps, False)
+            self._rollouts[name] = rollout if n_seeds is None else jax.vmap(rollout, in_axes=(0, None))
+        self.env = self.envs[course]
+        self.seeds = self.seed_base + jnp.arange(config.eval_episodes, dtype=jnp.uint32)
+        self._compiled = None
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        self.compile_s: float | None = None
+        self._compile_reported = False
+
+    def compile_async(self, params_like: Any) -> None:
+        """Start compiling for parameters shaped like `params_like` (not read, only its shapes)."""
+        if self._compiled is not None or self._thread is not None:
+            return
+        abstract = _abstract(params_like)
+        self._thread = threading.Thread(target=self._compile, args=(abstract,), daemon=True,
+                                        name="icarus-eval-compile")
+        self._thread.start()
+
+    def _compile(self, abstract) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._compiled = {name: jax.jit(fn).lower(abstract, self.seeds).compile()
+                              for name, fn in self._rollouts.items()}
+        except BaseException as err:  # re-raised in the loop's thread by `wait`
+            self._error = err
+        self.compile_s = time.perf_counter() - t0
+
+    def wait(self) -> None:
+        """Block until the ahead-of-time compile is done (re-raising its error, if any)."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def __call__(self, params) -> dict | list[dict]:
+        if self._compiled is None:
+            self.compile_async(params)
+        self.wait()
+        # One device: the compiled call takes the inputs it was compiled for (the training state
+        # may be replicated over a mesh).
+        params = jax.device_put(params, jax.devices()[0])
+        t0 = time.perf_counter()
+        raws = [jax.device_get(self._compiled[name](params, base + jnp.arange(self.episodes, dtype=jnp.uint32)))
+                for name, base in self.sets]
+        run_s = time.perf_counter() - t0
+        compile_s = 0.0 if self._compile_reported else float(self.compile_s or 0.0)
+        self._compile_reported = True
+        timing = {"compile_s": compile_s, "run_s": run_s}
+        if self.n_seeds is None:
+            return self._document(raws, timing)
+        return [self._document([jax.tree_util.tree_map(lambda x: x[k], raw) for raw in raws], timing)
+                for k in range(self.n_seeds)]
+
+    def _document(self, raws, timing) -> dict:
+        results = [summarize(raw, course=name, seed_base=base, max_steps=self.max_steps,
+                             dt_s=self.env.dt, timing=timing, action_mode=self.action_mode)
+                   for raw, (name, base) in zip(raws, self.sets)]
+        benchmark, validation = results[0], results[1:]
+        sets = validation_sets(self.episodes)
+        return {**dict(benchmark), "validation": {
+            "rule": SELECTION_RULE, "kpis": pooled_kpis(validation),
+            "sets": [{**v.describe(), "harness_hash": r.harness_hash, "kpis": r.kpis}
+                     for v, r in zip(sets, validation)]}}
