@@ -150,8 +150,9 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
     state = jax.jit(lambda k: wrapper.reset(k, stage))(jax.random.split(jax.random.PRNGKey(0), batch))
     state = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
     run = jax.jit(run, donate_argnums=0)
+    probe = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)  # `state` is donated
     compile_s, sps = _timed(run, (state, jax.random.PRNGKey(2)), repeats, steps, batch)
-    last, _ = run((state, jax.random.PRNGKey(3)))
+    last, _ = run((probe, jax.random.PRNGKey(3)))
     resets, reused = (int(x) for x in pool_reuse(last))  # of one call
     return {"batch": batch, "what": f"env ({substep} substep{', policy' if policy else ''})", "policy": policy,
             "geoms": env.drone.model.ngeom, "pool": pool, "resets": resets, "reused": reused,

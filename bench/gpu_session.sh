@@ -21,7 +21,9 @@ for part in $parts; do case $part in
   brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;
   startup) TMO=150 run startup python3 -m bench.startup --preset default --runs cold warm --json "$R/startup.json";;
   default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;
+  sweep) TMO=330 run sweep python3 -m icarus_jax.train --seeds 5 --out "$R/sweep" --no-progress;;
+  braxfast) TMO=200 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --brax-curve off --json "$R/brax.json";;
 esac; done
-rm -rf "$R"/default_run/checkpoints "$R"/default_run/tb
+rm -rf "$R"/default_run/checkpoints "$R"/default_run/tb "$R"/sweep/*/checkpoints "$R"/sweep/*/tb
 tar czf "${OUT:-/tmp/out}/results.tgz" -C "$R/.." r
 echo "total $(($(date +%s) - t0)) s"
