@@ -17,7 +17,7 @@ import numpy as np
 
 from icarus_jax.checkpoint import TrainCheckpointer, save_policy
 from icarus_jax.config import TrainConfig, config_hash
-from icarus_jax.eval.grade import rank_key
+from icarus_jax.eval.selection import selection_key
 from icarus_jax.progress import MetricsLog, ProgressBar, TensorBoardLog
 from icarus_jax.runfiles import read_json, write_json
 
@@ -96,15 +96,17 @@ class CheckpointCadence:
 
 class KeepEvaluations:
     """eval/eval_<iteration>.json for every evaluation, and best/ (policy and eval.json) for the
-    best so far by `rank_key`."""
+    best so far by `eval.selection.selection_key`: the validation episodes' scores, never the
+    benchmark's it is then graded on."""
 
     def __init__(self, run_dir: Path, config: TrainConfig):
         self.run_dir, self.config = run_dir, config
         self.best_key, self.best_kpis, self.last = None, None, None
         best_file = run_dir / "best" / "eval.json"
         if best_file.is_file():
-            self.best_kpis = read_json(best_file).get("kpis")
-            self.best_key = rank_key(self.best_kpis) if self.best_kpis else None
+            best_doc = read_json(best_file)
+            self.best_kpis = best_doc.get("kpis")
+            self.best_key = selection_key(best_doc) if self.best_kpis else None
 
     def __call__(self, env_steps, metrics: ChunkMetrics, eval_result) -> None:
         if eval_result is None:
@@ -112,11 +114,13 @@ class KeepEvaluations:
         it = int(metrics["iteration"])
         write_json(self.run_dir / "eval" / f"eval_{it:07d}.json", eval_result)
         self.last = eval_result
-        key = rank_key(eval_result["kpis"])
+        key = selection_key(eval_result)
         if self.best_key is None or key < self.best_key:
             self.best_key, self.best_kpis = key, eval_result["kpis"]
+            validation = eval_result.get("validation")
             save_policy(self.run_dir / "best", metrics.state.params, self.config,
-                        {"iteration": it, "env_steps": env_steps, "kpis": self.best_kpis})
+                        {"iteration": it, "env_steps": env_steps, "kpis": self.best_kpis,
+                         "validation_kpis": validation["kpis"] if validation else None})
             write_json(self.run_dir / "best" / "eval.json", eval_result)
 
 
