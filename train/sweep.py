@@ -202,19 +202,24 @@ def sweep_summary(run_dir: Path, seeds: list[int]) -> dict:
 
 
 def summary_table(summary: dict) -> str:
-    """The summary as a text table: one line per seed."""
+    """The summary as a text table: one line per seed; "to X" is the env steps (M) and seconds at
+    which the validation score, then the benchmark's, first reached grade X."""
     def steps(entry):
-        return "-" if entry is None else f"{entry['env_steps'] / 1e6:.1f}M/{entry['wall_s']:.0f}s"
+        return "-" if entry is None else f"{entry['env_steps'] / 1e6:.0f}M/{entry['wall_s']:.0f}s"
+
+    def first(r, g):
+        return f"{steps(r['first_reached'].get('validation_' + g))} {steps(r['first_reached'].get('benchmark_' + g))}"
+
+    def num(v, fmt="{:.2f}"):
+        return "-" if v is None else fmt.format(v)
 
     head = (f"{'seed':>5} {'final':>5} {'lap_s':>6} {'best':>4} {'best_lap':>8} "
-            + " ".join(f"{'to ' + g:>13}" for g in SUMMARY_GRADES) + f" {'stage':>5} {'prom':>4} {'dem':>4}")
+            + " ".join(f"{'to ' + g + ' (val bench)':>23}" for g in SUMMARY_GRADES)
+            + f" {'stage':>5} {'prom':>4} {'dem':>4}")
     lines = [head]
     for r in summary["per_seed"]:
-        lap = "-" if r["final_lap_s"] is None else f"{r['final_lap_s']:.2f}"
-        best_lap = "-" if r["best_lap_s"] is None else f"{r['best_lap_s']:.2f}"
-        firsts = " ".join(f"{steps(r['first_reached'].get('benchmark_' + g)):>13}" for g in SUMMARY_GRADES)
-        lines.append(f"{r['seed']:>5} {r['final_grade'] or '-':>5} {lap:>6} {r['best_grade'] or '-':>4} "
-                     f"{best_lap:>8} {firsts} {r['stage'] if r['stage'] is not None else '-':>5} "
-                     f"{r['promotions'] if r['promotions'] is not None else '-':>4} "
-                     f"{r['demotions'] if r['demotions'] is not None else '-':>4}")
+        lines.append(f"{r['seed']:>5} {r['final_grade'] or '-':>5} {num(r['final_lap_s']):>6} "
+                     f"{r['best_grade'] or '-':>4} {num(r['best_lap_s']):>8} "
+                     + " ".join(f"{first(r, g):>23}" for g in SUMMARY_GRADES)
+                     + f" {num(r['stage'], '{}'):>5} {num(r['promotions'], '{}'):>4} {num(r['demotions'], '{}'):>4}")
     return "\n".join(lines)
