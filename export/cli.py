@@ -103,7 +103,7 @@ def _run(args: argparse.Namespace) -> int:
         layers = weights.policy_layers(params)
         weights.check_layers(policy_fn, params, layers)
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise CliError(f"{source}: cannot export a policy ({err})") from err
+        raise CliError(f"cannot export a policy: {err}") from err
     sizes = [weights.OBS_SIZE] + [int(b.shape[0]) for _, b in layers]
     action_mode = (meta.get("config") or {}).get("action_mode", "ctbr")
     description = f"Policy: {label}, iteration {meta.get('iteration', '?')}, action mode {action_mode!r}."
@@ -126,9 +126,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.onnx is not None:
         from icarus_jax.export import onnx_model
         onnx_path = Path(args.onnx)
-        model = onnx_model.onnx_bytes(policy_fn, params, {
-            "icarus_interface": interface.INTERFACE_FILE, "action_mode": action_mode,
-            "description": description})
+        try:
+            model = onnx_model.onnx_bytes(source, {
+                "icarus_interface": interface.INTERFACE_FILE, "action_mode": action_mode,
+                "description": description})
+        except onnx_model.OnnxExportError as err:
+            raise CliError(str(err)) from err
         diff = onnx_model.check_onnx(model, layers)
         if diff is not None and not diff <= 1e-5:
             raise CliError(f"the ONNX model differs from the policy by {diff:.2e} (onnxruntime): not written")

@@ -116,6 +116,16 @@ def test_onnx_matches_jax_policy(exported, flights):
     diff = np.abs(run_onnx(model, obs) - flights["raw"].reshape(-1, 4))
     assert diff.max() <= TOL, diff.max()
     assert run_onnx(model, obs[:1]).shape == (1, 4)  # any batch size, one observation onboard
+    import onnxruntime as ort
+    meta = ort.InferenceSession(model, providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+    assert meta["action_mode"] == "ctbr" and meta["icarus_interface"] == interface.INTERFACE_FILE
+
+
+def test_onnx_export_leaves_this_process_jax_alone(exported):
+    # jax2onnx replaces jax.numpy functions when it loads (jnp.cumsum(x, 0) then fails); the
+    # conversion runs in a child process so that the env keeps working here after an export.
+    assert "jax2onnx" not in sys.modules
+    np.testing.assert_allclose(np.asarray(jnp.cumsum(jnp.ones((2, 3)), 0)), [[1, 1, 1], [2, 2, 2]])
 
 
 def test_c_matches_jax_policy(c_library, flights):
