@@ -22,6 +22,7 @@ rotation matrix. A gate's yaw is its direction of travel (its normal) about worl
 import numpy as np
 
 # --- constants: begin ---
+# In the checkout this block reads the live values; the export writes them in as literals.
 from icarus_jax.export.interface import reference_constants as _constants  # noqa: E402
 
 globals().update(_constants())
