@@ -113,7 +113,7 @@ def _save_in_progress(ck: Path, before: set[str]) -> bool:
         names = os.listdir(ck)
     except FileNotFoundError:
         return False
-    return any(".orbax-checkpoint-tmp" in n or (n.isdigit() and n not in before and not (ck / n / CHECKSUMS).exists())
+    return any(n not in before and (".orbax-checkpoint-tmp" in n or (n.isdigit() and not (ck / n / CHECKSUMS).exists()))
                for n in names)
 
 
