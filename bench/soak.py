@@ -1,8 +1,12 @@
 """Soak: train one CPU run under `timeout -s TERM` again and again (resume after resume) to the
 end of its steps, then once uninterrupted, and check that both end in the same training state.
 
-    python -m bench.soak --total-steps 1_500_000 --out runs/soak        # ~20 min, 2-core CPU
-    python -m bench.soak --total-steps 300_000 --min-s 20 --max-s 60    # a short one (~4 min)
+    python -m bench.soak --total-steps 1_500_000 --out runs/soak        # the long soak
+    python -m bench.soak --total-steps 327_680 --min-s 40 --max-s 90    # a short one
+
+--total-steps sets the length (smoke preset otherwise). Measured on a shared 2-core CPU at load
+~11: the short one took 6 min uninterrupted and 15 min in 10 interrupted attempts; an idle CPU
+runs the smoke preset several times faster, so scale --total-steps to the time you have.
 
 The uninterrupted run goes first (it also fills the compilation cache the attempts read). Each
 attempt runs `timeout -s TERM T python -m icarus_jax.train ...` with T drawn uniformly from
