@@ -233,7 +233,7 @@ def brax_env(env, episode_log: bool, num_envs: int, refresh_every: int):
             info["episode_metrics"] = metrics
             return state.replace(info=info)
 
-    batched = PeriodicRefresh(AutoResetWrapper(env, default_pool_size(num_envs)), refresh_every)
+    batched = PeriodicRefresh(AutoResetWrapper(env, default_pool_size(num_envs, refresh_every)), refresh_every)
     return EpisodeLog(batched) if episode_log else batched
 
 

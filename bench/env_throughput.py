@@ -128,7 +128,7 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
         env._data0 = mjx.make_data(env.drone.model)
     if substep == "mjx":
         full_mjx_substep(env)
-    pool = default_pool_size(batch) if pool_fraction is None else max(1, round(batch * pool_fraction))
+    pool = default_pool_size(batch, steps) if pool_fraction is None else max(1, round(batch * pool_fraction))
     wrapper = AutoResetWrapper(env, pool)
     nets, params = make_networks(env.observation_size, env.action_size, (256, 256), jax.random.PRNGKey(1), -0.5)
     policy_fn = make_policy_fn(nets)

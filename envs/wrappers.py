@@ -26,7 +26,14 @@ from flax import struct
 from icarus_jax.envs.env import EpisodeStart, RacingEnv
 
 POOL_KEY = "reset_pool"
-POOL_FRACTION = 4  # default pool: one start per this many envs (bench/env_throughput.py --pool)
+# Default pool size (bench/env_throughput.py --pool measures others): a quarter of the envs (a
+# refresh of 2,048 starts was 3.6% of a default GPU iteration, BENCHMARKS.md session 2), and at
+# least enough for every reset of an iteration whose episodes average this many steps: a long
+# unroll (the seed preset: 10 envs x 2,048 steps) would otherwise share two starts among hundreds
+# of resets. Early training's crash-heavy episodes are shorter; the resets beyond P are counted
+# (`reset/pool_reuse`).
+POOL_MIN_FRACTION = 4
+POOL_EPISODE_STEPS = 128
 _POOL_STREAM = 0x5EED  # folds the pool's key out of the first env's, apart from its own draws
 _MIX_STREAM = 0x313  # folds the stage-mix draws out of a refresh's key (the starts' draws unchanged)
 
@@ -45,8 +52,9 @@ class ResetPool:
         return self.starts.obs.shape[0]
 
 
-def default_pool_size(num_envs: int) -> int:
-    return max(1, num_envs // POOL_FRACTION)
+def default_pool_size(num_envs: int, steps_per_refresh: int) -> int:
+    """Starts per pool for `num_envs` envs that run `steps_per_refresh` steps between refreshes."""
+    return max(1, num_envs // POOL_MIN_FRACTION, -(-num_envs * steps_per_refresh // POOL_EPISODE_STEPS))
 
 
 def _where(done: jax.Array, a, b):

@@ -107,7 +107,8 @@ def stack_states(states: list[TrainState]) -> TrainState:
 def batch_env(config: TrainConfig, env: RacingEnv) -> AutoResetWrapper:
     """The training batch: `env` vmapped over `config.num_envs`, auto-reset from a pool of starts
     (a `config.stage_mix` fraction of them from earlier stages)."""
-    return AutoResetWrapper(env, default_pool_size(config.num_envs), stage_mix=config.stage_mix)
+    return AutoResetWrapper(env, default_pool_size(config.num_envs, config.unroll_length),
+                            stage_mix=config.stage_mix)
 
 
 def curriculum_table(config: TrainConfig, env: RacingEnv) -> StageTable:
