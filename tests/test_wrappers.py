@@ -50,3 +50,13 @@ def test_freeze_on_done_holds_the_terminal_state(short_step):
     for a, b in zip(jax.tree_util.tree_leaves(terminal), jax.tree_util.tree_leaves(state)):
         np.testing.assert_array_equal(a, np.asarray(b))
     assert int(state.info["outcome"].episode_steps) == 3
+
+
+def test_default_pool_covers_an_iteration_of_128_step_episodes():
+    from icarus_jax.envs.wrappers import default_pool_size
+
+    for num_envs, unroll in ((8192, 32), (256, 32), (64, 16), (10, 2048)):  # presets' shapes
+        size = default_pool_size(num_envs, unroll)
+        assert size >= num_envs // 4 and size * 128 >= num_envs * unroll, (num_envs, unroll, size)
+    assert default_pool_size(8192, 32) == 2048  # the GPU default's measured pool, unchanged
+    assert default_pool_size(10, 2048) == 160  # the seed preset: 20480 steps / 128
