@@ -260,7 +260,9 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
     chunks_done = int(np.min(np.asarray(ts.iteration))) // chunk_len
     compile_ahead = getattr(evaluator, "compile_async", None)
     if compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks:
-        compile_ahead(ts.params)  # compiles while the first chunk compiles and runs
+        # Compiles in a thread while the first chunks compile and run; the first evaluation waits
+        # for it only if it is not done by then. No evaluation compiles inside the loop.
+        compile_ahead(ts.params)
     with _StopFlag() as stop:
         while chunks_done < n_chunks:
             t0 = time.monotonic()
@@ -268,8 +270,6 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
             metrics = jax.device_get(metrics)
             if compile_s is None:
                 compile_s = time.monotonic() - t0
-                if compile_ahead is not None:
-                    evaluator.wait()  # no compile inside the loop after the first chunk
             _check_health(metrics, chunks_done, chunk_len, hooks_per_run, run_dirs, sweep)
             ts = new_ts
             chunks_done += 1
