@@ -137,6 +137,9 @@ def test_callbacks_get_each_chunk_once_per_seed(runs):
     for env_steps, metrics, doc, _, _ in sweep_calls:
         path = seed_dir(runs["root"] / "sweep", metrics["seed"]) / "eval" / f"eval_{metrics['iteration']:07d}.json"
         assert json.loads(path.read_text())["kpis"] == json.loads(json.dumps(doc["kpis"]))
+    # The evaluator compiled once, ahead of time (reported by the first evaluation), then reused.
+    compile_s = [c[2]["timing"]["compile_s"] for c in sweep_calls]
+    assert compile_s[0] > 0 and compile_s[2:] == [0.0, 0.0]
     records = [json.loads(line) for line in (seed_dir(runs["root"] / "sweep", 4) / "metrics.jsonl").read_text().splitlines()]
     assert sweep_calls[3][1]["loss/total"] == records[-1]["loss/total"]
     assert single_calls[1][1]["loss/total"] == pytest.approx(sweep_calls[2][1]["loss/total"], rel=1e-4)

@@ -259,14 +259,20 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
     compile_s, stopped_by = None, None
     chunks_done = int(np.min(np.asarray(ts.iteration))) // chunk_len
     compile_ahead = getattr(evaluator, "compile_async", None)
-    if compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks:
-        # Compiles in a thread while the first chunks compile and run; the first evaluation waits
-        # for it only if it is not done by then. No evaluation compiles inside the loop.
-        compile_ahead(ts.params)
+    if not (compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks):
+        compile_ahead = None
+    params_like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts.params)
     with _StopFlag() as stop:
         while chunks_done < n_chunks:
             t0 = time.monotonic()
             new_ts, metrics = chunk(ts)
+            if compile_ahead is not None:
+                # The training step is compiled and the first chunk dispatched: the evaluator
+                # compiles in a thread while the chunks run (on a GPU, beside them; it does not
+                # compete with the step's own compile), and the first evaluation waits for it
+                # only if it is not done by then. No evaluation compiles inside the loop.
+                compile_ahead(params_like)
+                compile_ahead = None
             metrics = jax.device_get(metrics)
             if compile_s is None:
                 compile_s = time.monotonic() - t0
