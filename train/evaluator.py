@@ -1,10 +1,9 @@
 """The periodic Track Alpha evaluation of a training run, compiled once per run and ahead of time.
 
 `PeriodicEvaluator` lowers and compiles the harness's rollouts from the parameters' shapes alone
-(`jax.jit(...).lower(...).compile()`), in a thread the loop starts once the training step is
-compiled and its first chunk dispatched: XLA compiles release the GIL, so the evaluator compiles
-while the chunks run (on a GPU host, on CPU cores the device does not need), and no evaluation
-ever compiles inside the loop. With `n_seeds`, one vmapped call scores every
+(`jax.jit(...).lower(...).compile()`) in a thread (XLA compiles release the GIL) that the loop
+starts beside the training step's compile, or right after it on a small host
+(`train.loop.SPARE_CORES_FOR_COMPILE`): no evaluation ever compiles inside the loop. With `n_seeds`, one vmapped call scores every
 seed of a sweep.
 
 Each evaluation scores the Track Alpha benchmark (for the logs) and the validation sets of

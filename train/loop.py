@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import signal
 import time
 from pathlib import Path
@@ -28,6 +29,11 @@ from icarus_jax.train.step import (
     TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
 
 RESULTS_VERSION = "1.0"
+# The periodic evaluator compiles in a thread, never inside the loop: beside the training step's
+# own compile on a host with at least this many cores (a GPU host), else right after it (on a
+# 2-core CPU two compiles at once delayed the first iteration and saved nothing). The first
+# evaluation waits for it only if it is not done by then.
+SPARE_CORES_FOR_COMPILE = 4
 OVERRIDE_HISTORY = "resume_overrides"  # config.json key: what each --resume changed, in order
 
 
@@ -262,15 +268,17 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
     if not (compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks):
         compile_ahead = None
     params_like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts.params)
+    if compile_ahead is not None and (os.cpu_count() or 1) >= SPARE_CORES_FOR_COMPILE:
+        # A host with cores to spare compiles the evaluator beside the training step's compile.
+        compile_ahead(params_like)
+        compile_ahead = None
     with _StopFlag() as stop:
         while chunks_done < n_chunks:
             t0 = time.monotonic()
             new_ts, metrics = chunk(ts)
             if compile_ahead is not None:
-                # The training step is compiled and the first chunk dispatched: the evaluator
-                # compiles in a thread while the chunks run (on a GPU, beside them; it does not
-                # compete with the step's own compile), and the first evaluation waits for it
-                # only if it is not done by then. No evaluation compiles inside the loop.
+                # A small host: once the step is compiled and the first chunk dispatched, so the
+                # two compiles do not share its cores and delay the first iteration.
                 compile_ahead(params_like)
                 compile_ahead = None
             metrics = jax.device_get(metrics)
