@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import signal
 import time
 from pathlib import Path
@@ -28,6 +29,11 @@ from icarus_jax.train.step import (
     TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
 
 RESULTS_VERSION = "1.0"
+# The periodic evaluator compiles in a thread, never inside the loop: beside the training step's
+# own compile on a host with at least this many cores (a GPU host), else right after it (on a
+# 2-core CPU two compiles at once delayed the first iteration and saved nothing). The first
+# evaluation waits for it only if it is not done by then.
+SPARE_CORES_FOR_COMPILE = 4
 OVERRIDE_HISTORY = "resume_overrides"  # config.json key: what each --resume changed, in order
 
 
@@ -259,17 +265,25 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
     compile_s, stopped_by = None, None
     chunks_done = int(np.min(np.asarray(ts.iteration))) // chunk_len
     compile_ahead = getattr(evaluator, "compile_async", None)
-    if compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks:
-        compile_ahead(ts.params)  # compiles while the first chunk compiles and runs
+    if not (compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks):
+        compile_ahead = None
+    params_like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts.params)
+    if compile_ahead is not None and (os.cpu_count() or 1) >= SPARE_CORES_FOR_COMPILE:
+        # A host with cores to spare compiles the evaluator beside the training step's compile.
+        compile_ahead(params_like)
+        compile_ahead = None
     with _StopFlag() as stop:
         while chunks_done < n_chunks:
             t0 = time.monotonic()
             new_ts, metrics = chunk(ts)
+            if compile_ahead is not None:
+                # A small host: once the step is compiled and the first chunk dispatched, so the
+                # two compiles do not share its cores and delay the first iteration.
+                compile_ahead(params_like)
+                compile_ahead = None
             metrics = jax.device_get(metrics)
             if compile_s is None:
                 compile_s = time.monotonic() - t0
-                if compile_ahead is not None:
-                    evaluator.wait()  # no compile inside the loop after the first chunk
             _check_health(metrics, chunks_done, chunk_len, hooks_per_run, run_dirs, sweep)
             ts = new_ts
             chunks_done += 1
