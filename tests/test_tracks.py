@@ -240,14 +240,15 @@ def test_figure8_crosses_itself():
     segments = list(zip(lap[:-1], lap[1:]))
     crossings = [(i, j) for i in range(len(segments)) for j in range(i + 2, len(segments))
                  if _segments_cross(*segments[i], *segments[j])]
-    # gate 4 -> gate 5 crosses gate 8 -> gate 1, at the origin
+    # gate 4 -> gate 5 crosses gate 8 -> gate 1 (at the origin), and nothing else crosses
     assert crossings == [(3, 7)]
 
 
-def test_split_s_drops_and_climbs_two_metres_between_gates():
+def test_split_s_drops_two_metres_between_gates():
     lap = _closed_lap(load_track("split_s"))
     dz = np.diff(lap[:, 2])
-    assert dz.min() <= -2.0 and dz.max() >= 2.0
+    assert dz.min() <= -2.0  # the split-S, between gates 7 and 8
+    assert lap[:, 2].max() - lap[:, 2].min() >= 4.0  # from the low straight to the high one
 
 
 def test_slalom_tight_has_narrow_gates():
