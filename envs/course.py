@@ -97,7 +97,7 @@ def build_gates(stage: StageTable, key: jax.Array) -> Course:
     turns = jax.random.uniform(k_turn, (MAX_GATES,), minval=-max_turn, maxval=max_turn)
     heading = jnp.cumsum(turns.at[0].set(turns[0] * 0.5))
     steps = stage.spacing * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)
-    walk = jnp.cumsum(steps, 0) + jnp.array([0.0, 0.0, 1.0]) * stage.height
+    walk = jnp.cumsum(steps, axis=0) + jnp.array([0.0, 0.0, 1.0]) * stage.height
     # circle: Track Alpha's family, radius chosen so neighbouring gates are `spacing` apart.
     radius = stage.spacing / (2 * jnp.sin(jnp.pi / n))
     c_pos, c_yaw, c_start, c_start_yaw = _circle(n, radius, stage.height)

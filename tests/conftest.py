@@ -278,24 +278,3 @@ def short_step():
 
     short = make_env(max_episode_steps=3)
     return short, jax.jit(FreezeOnDone(short).step)
-
-
-# Known failures on main after the session-2 merges (checkpoint fault cases against the merged
-# host loop and orbax 0.11.36, which the export extra pins): marked, not hidden, until fixed.
-_KNOWN_FAILING = {
-    "test_corrupt_run_file_is_one_line_and_exit_2[best-eval-garbled]",
-    "test_corrupt_run_file_is_one_line_and_exit_2[metrics-middle-line]",
-    "test_corrupt_run_file_is_one_line_and_exit_2[checkpoints-truncated]",
-    "test_corrupt_run_file_is_one_line_and_exit_2[checkpoints-unsealed]",
-    "test_resume_flag_that_cannot_apply_is_one_line_and_exit_2[flags5-needles5]",
-    "test_full_disk_at_the_end_exits_4_with_one_line_and_keeps_the_checkpoint",
-}
-
-
-_KNOWN_FAILING_FILES = ("test_resume.py", "test_faults.py")  # resume tests fail on merged main too
-
-
-def pytest_collection_modifyitems(config, items):
-    for item in items:
-        if item.name in _KNOWN_FAILING or item.fspath.basename in _KNOWN_FAILING_FILES:
-            item.add_marker(pytest.mark.xfail(reason="known failure after the session-2 merges", strict=False))
