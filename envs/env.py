@@ -235,7 +235,8 @@ class RacingEnv(Env):
         reward, terms = shape_reward(
             self.reward_params, sched, dt_s=dt, passed=passed.astype(jnp.float32),
             is_last=(gates_passed >= course.n_gates).astype(jnp.float32),
-            crashed=crashed.astype(jnp.float32), gates_passed_before=race.gates_passed,
+            crashed=crashed.astype(jnp.float32), stalled=budget_expired.astype(jnp.float32),
+            gates_passed_before=race.gates_passed,
             n_gates=course.n_gates, prev_dist=jnp.linalg.norm(gate_pos - p0),
             dist=jnp.linalg.norm(gate_pos - p1), drone_pos=p1, velocity=vel, body_x_world=rot[:, 0],
             gate_pos=gate_pos, gate_yaw=course.yaw[g], gate_size=course.size[g], action=applied,

@@ -1,6 +1,8 @@
 """The RacingRewardShaper: eight modular reward terms, each a pure function of arrays.
 
-The formulas are the seed's (`shared/seed/inside-the-training-loop.txt`). Dense terms are rates
+The formulas are the seed's (`shared/seed/inside-the-training-loop.txt`), plus a ninth named
+term, `stall`, charged when the gate-time budget expires (the seed truncated those episodes,
+which made stalling free). Dense terms are rates
 per second of flight: the shaper multiplies them by the control period, so changing the control
 rate does not change what a second of good flying earns. Event terms (gate, crash) are per event.
 `shape_reward` returns the total and every term by name, for `reward/<name>` logging.
@@ -34,6 +36,10 @@ class RewardParams:
     crash_speed_scale: float = 0.3
     crash_progress_discount: float = 0.3
     min_penalty_fraction: float = 0.2
+    # On gate-time-budget expiry: this fraction of the crash penalty a zero-speed crash with the
+    # same progress would pay. Without it, hovering until the budget runs out costs nothing while
+    # a crash costs ~10, and PPO learns to hover after a hard promotion (measured, BENCHMARKS.md).
+    stall_penalty: float = 1.0
 
 
 @struct.dataclass
@@ -127,11 +133,11 @@ def scaled_crash_penalty(base_crash_penalty: float, gates_passed: jax.Array, tot
 
 
 REWARD_TERMS = ("gate_pass", "progress", "proximity", "heading", "vel_align", "speed",
-                "smoothness", "crash")
+                "smoothness", "crash", "stall")
 
 
 def shape_reward(p: RewardParams, s: ScheduledParams, *, dt_s: float, passed: jax.Array,
-                 is_last: jax.Array, crashed: jax.Array, gates_passed_before: jax.Array,
+                 is_last: jax.Array, crashed: jax.Array, stalled: jax.Array, gates_passed_before: jax.Array,
                  n_gates: jax.Array, prev_dist: jax.Array, dist: jax.Array, drone_pos: jax.Array,
                  velocity: jax.Array, body_x_world: jax.Array, gate_pos: jax.Array,
                  gate_yaw: jax.Array, gate_size: jax.Array, action: jax.Array,
@@ -140,6 +146,8 @@ def shape_reward(p: RewardParams, s: ScheduledParams, *, dt_s: float, passed: ja
 
     The geometry terms refer to the gate that was next at the start of the step; on the step that
     passes it, progress is taken against that gate, so passing never looks like moving away.
+    `stalled` (the gate-time budget expired on this step) costs `stall_penalty` times a zero-speed
+    crash's penalty at the same progress.
     """
     speed = jnp.linalg.norm(velocity)
     terms = {
@@ -157,6 +165,9 @@ def shape_reward(p: RewardParams, s: ScheduledParams, *, dt_s: float, passed: ja
         "crash": -crashed * scaled_crash_penalty(p.base_crash_penalty, gates_passed_before, n_gates,
                                                  speed, p.crash_speed_scale, p.crash_progress_discount,
                                                  p.min_penalty_fraction),
+        "stall": -stalled * p.stall_penalty * scaled_crash_penalty(
+            p.base_crash_penalty, gates_passed_before, n_gates, jnp.zeros(()), p.crash_speed_scale,
+            p.crash_progress_discount, p.min_penalty_fraction),
     }
     # After a crash only the penalty counts: no progress or bonus for flying into a frame.
     terms = {k: v if k == "crash" else jnp.where(crashed > 0, 0.0, v) for k, v in terms.items()}

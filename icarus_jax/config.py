@@ -57,6 +57,7 @@ class TrainConfig:
     hidden: tuple[int, ...] = (256, 256)
     init_log_std: float = -0.5
     reward_scale: float = 1.0
+    stall_penalty: float = 1.0  # x a zero-speed crash's penalty when the gate-time budget expires
     normalize_advantage: bool = True
     # host loop
     iterations_per_chunk: int = 10  # train iterations per compiled call (one progress update)
@@ -117,6 +118,7 @@ class TrainConfig:
              "one or more positive layer widths, e.g. 256,256")
         need(-5 <= self.init_log_std <= 1, "init_log_std", "in [-5, 1]")
         need(self.reward_scale > 0, "reward_scale", "> 0")
+        need(0 <= self.stall_penalty <= 10, "stall_penalty", "in [0, 10] (0: stalling is free)")
         need(self.iterations_per_chunk >= 1, "iterations_per_chunk", ">= 1")
         need(self.checkpoint_every_chunks >= 1, "checkpoint_every_chunks", ">= 1")
         need(self.keep_checkpoints >= 1, "keep_checkpoints", ">= 1")
@@ -135,10 +137,14 @@ class TrainConfig:
         unknown = sorted(set(data) - names)
         if unknown:
             raise ConfigError(f"unknown config field(s) {', '.join(unknown)}")
-        data = dict(data)
+        data = {**_ADDED_FIELDS, **data}
         if "hidden" in data:
             data["hidden"] = tuple(data["hidden"])
         return cls(**data)
+
+
+# Fields added after runs were written: the value that reproduces a run whose config.json lacks one.
+_ADDED_FIELDS: dict[str, Any] = {"stall_penalty": 0.0}
 
 
 # On --resume a flag may change these fields: none changes a shape or a structure in the
@@ -146,7 +152,8 @@ class TrainConfig:
 # schedule end, other cadences). train.loop.apply_resume_overrides applies them.
 RESUME_OVERRIDABLE = frozenset({
     "total_steps", "max_episode_steps", "update_epochs", "learning_rate", "gamma", "gae_lambda",
-    "clip_eps", "ent_coef", "vf_coef", "max_grad_norm", "reward_scale", "normalize_advantage",
+    "clip_eps", "ent_coef", "vf_coef", "max_grad_norm", "reward_scale", "stall_penalty",
+    "normalize_advantage",
     "checkpoint_every_chunks", "keep_checkpoints", "eval_every_chunks", "eval_episodes", "devices",
     "promotion_check", "demotion_threshold", "demotion_patience", "stage_mix"})
 # Fixed for the life of a run, each with the reason a resume refuses to change it.

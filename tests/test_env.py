@@ -176,6 +176,9 @@ def test_gate_time_budget_ends_episode_as_termination(env, scripted):
     assert rec["truncation"][t, i] == 0.0
     assert rec["episode_time_s"][t, i] == pytest.approx((t + 1) * DT)
     assert rec["reward/crash"][t, i] == 0.0
+    # ... and it costs what a zero-speed crash before the first gate would: the full 10.
+    assert rec["reward/stall"][t, i] == pytest.approx(-10.0, rel=1e-5)
+    assert (rec["reward/stall"][:t, i] == 0.0).all()
     # Hovering in still air holds the altitude meanwhile.
     z = rec["qpos"][:t, i, 2]
     assert np.ptp(z) < 0.03

@@ -187,23 +187,24 @@ PARAMS = RewardParams(
     w_gate=10.0, lap_bonus=20.0, w_progress=1.0, w_proximity=1.0, approach_range=5.0,
     w_heading=0.2, min_speed=0.5, speed_scale_max=10.0, w_action_change=0.5, w_jerk=0.25,
     base_crash_penalty=10.0, crash_speed_scale=0.3, crash_progress_discount=0.3,
-    min_penalty_fraction=0.2)
+    min_penalty_fraction=0.2, stall_penalty=1.0)
 
 
-def _shape(crashed=0.0, dt_s=0.02, **over):
+def _shape(crashed=0.0, dt_s=0.02, params=PARAMS, **over):
     # Drone at (0, 0, 2) flying 3 m/s straight at a 1 m gate 4 m ahead, level, steady actions.
-    kw = dict(passed=v(0.0), is_last=v(0.0), crashed=v(crashed), gates_passed_before=jnp.int32(1),
+    kw = dict(passed=v(0.0), is_last=v(0.0), crashed=v(crashed), stalled=v(0.0),
+              gates_passed_before=jnp.int32(1),
               n_gates=jnp.int32(3), prev_dist=v(4.1), dist=v(4.0), drone_pos=v(0, 0, 2),
               velocity=v(3, 0, 0), body_x_world=v(1, 0, 0), gate_pos=v(4, 0, 2),
               gate_yaw=jnp.float32(0.0), gate_size=v(1.0), action=jnp.zeros(4),
               prev_action=jnp.zeros(4), prev_prev_action=jnp.zeros(4))
     kw.update(over)
-    return shape_reward(PARAMS, SCHED, dt_s=dt_s, **kw)
+    return shape_reward(params, SCHED, dt_s=dt_s, **kw)
 
 
 def test_shaper_returns_every_term_by_name_and_their_sum():
     total, terms = _shape()
-    assert tuple(terms) == REWARD_TERMS and len(REWARD_TERMS) == 8
+    assert tuple(terms) == REWARD_TERMS and len(REWARD_TERMS) == 9  # the seed's eight and stall
     hand = {
         "gate_pass": 0.0,
         "progress": 0.1,  # 4.1 - 4.0
@@ -213,6 +214,7 @@ def test_shaper_returns_every_term_by_name_and_their_sum():
         "speed": 0.02 * 0.25 * math.tanh(3 / 5),
         "smoothness": 0.0,
         "crash": 0.0,
+        "stall": 0.0,
     }
     for name, want in hand.items():
         assert float(terms[name]) == approx(want, rel=1e-4), name
@@ -235,8 +237,20 @@ def test_a_crash_pays_only_the_crash_penalty():
     want = 10 * (1 - 0.3 / 3) * (1 + 0.3 * 0.3)
     assert float(terms["crash"]) == approx(-want, rel=1e-5)
     assert float(total) == approx(-want, rel=1e-5)
-    for name in REWARD_TERMS[:-1]:
-        assert float(terms[name]) == 0.0, name
+    for name in REWARD_TERMS:
+        if name != "crash":
+            assert float(terms[name]) == 0.0, name
+
+
+def test_an_expired_gate_budget_costs_a_zero_speed_crash():
+    _, terms = _shape(stalled=v(1.0))
+    # 1 of 3 gates passed, no speed amplification: 10 * (1 - 0.3 / 3) = 9.0, whatever the speed.
+    assert float(terms["stall"]) == approx(-9.0, rel=1e-5)
+    assert float(terms["crash"]) == 0.0
+    _, early = _shape(stalled=v(1.0), gates_passed_before=jnp.int32(0))
+    assert float(early["stall"]) == approx(-10.0, rel=1e-5)
+    _, free = _shape(stalled=v(1.0), params=PARAMS.replace(stall_penalty=0.0))
+    assert float(free["stall"]) == 0.0
 
 
 def test_terms_vmap_over_a_batch():

@@ -19,6 +19,7 @@ import numpy as np
 from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer, save_policy
 from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, ConfigError, TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
+from icarus_jax.envs.rewards import RewardParams
 from icarus_jax.envs.stages import STAGE_SETS
 from icarus_jax.progress import ProgressBar, rewind_metrics
 from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
@@ -47,6 +48,7 @@ class RunError(ValueError):
 
 def env_for(config: TrainConfig) -> RacingEnv:
     return make_env(stages=STAGE_SETS[config.stages], action_mode=config.action_mode,
+                    reward=RewardParams(stall_penalty=config.stall_penalty),
                     max_episode_steps=config.max_episode_steps)
 
 
