@@ -3,7 +3,9 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Writes logs and JSON
 # under $OUT/r and tars them into $OUT/results.tgz. Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default sweep braxfast
+#   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
+#   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary)
 set -u
 export PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl && export PYTHONPATH=$PWD/.site || exit 1
@@ -23,7 +25,10 @@ for part in $parts; do case $part in
   default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;
   sweep) TMO=330 run sweep python3 -m icarus_jax.train --seeds 5 --out "$R/sweep" --no-progress;;
   braxfast) TMO=200 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --brax-curve off --json "$R/brax.json";;
+  sweep:*) name=${part#sweep:}; flags=${name#*:}; name=${name%%:*}
+    TMO=${SWEEP_TMO:-420} run "$name" python3 -m icarus_jax.train --out "$R/$name" --no-progress ${flags//,/ }
+    python3 -m bench.promotion_collapse "$R/$name" > "$R/$name.collapse" 2>&1; tail -1 "$R/$name.collapse";;
 esac; done
-rm -rf "$R"/default_run/checkpoints "$R"/default_run/tb "$R"/sweep/*/checkpoints "$R"/sweep/*/tb
+rm -rf "$R"/default_run/checkpoints "$R"/default_run/tb "$R"/*/seed_*/checkpoints "$R"/*/seed_*/tb
 tar czf "${OUT:-/tmp/out}/results.tgz" -C "$R/.." r
 echo "total $(($(date +%s) - t0)) s"
