@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from icarus_jax.config import PRESETS
+from icarus_jax.config import PRESETS, TrainConfig
 from icarus_jax.envs import StageConfig, make_env
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
@@ -228,3 +228,14 @@ def test_cli_bad_values_exit_2_naming_the_field(args, field, tmp_path):
     lines = [line for line in out.stderr.splitlines() if line.startswith("error")]
     assert len(lines) == 1 and field in lines[0], out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_cli_help_names_each_fields_default_once():
+    from icarus_jax.train.cli import build_parser
+
+    text = " ".join(build_parser().format_help().split())  # argparse wraps lines
+    assert "(default: None)" not in text
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else str(f.default)
+        assert text.count(f"{flag} V (default: {shown})") == 1, flag

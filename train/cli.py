@@ -45,8 +45,7 @@ def _parse_value(field: dataclasses.Field, text: str) -> Any:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m icarus_jax.train",
-                description="Train the racing policy through the 3 -> 5 -> 10 gate curriculum.",
-                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                description="Train the racing policy through the 3 -> 5 -> 10 gate curriculum.")
     p.add_argument("--preset", default=None, help=f"one of {sorted(PRESETS)} (default: default)")
     p.add_argument("--out", default=None, help="run directory (default: runs/<preset>-<time>)")
     p.add_argument("--resume", metavar="RUN_DIR", default=None,
