@@ -37,13 +37,15 @@ def peak_memory_bytes() -> int | None:
     return (stats or {}).get("peak_bytes_in_use")
 
 
-def time_call(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
-    """Median wall time of `fn()` (which must block until its device work is done)."""
+def time_call(fn: Callable[[], Any], repeats: int,
+              clock: Callable[[], float] = time.perf_counter) -> tuple[float, list[float]]:
+    """Median time of `fn()` (which must block until its device work is done): wall time, or
+    e.g. `time.process_time` (this process's CPU time: steadier on a CPU shared with others)."""
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return statistics.median(times), times
 
 

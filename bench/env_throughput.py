@@ -48,6 +48,10 @@ def reference_mjcf(params: DroneParams = DroneParams()) -> str:
 </mujoco>"""
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+CLOCK = CLOCKS["wall"]
+
+
 def _timed(run, carry, repeats: int, steps: int, batch: int) -> tuple[float, float]:
     """(compile s, control steps/s) of `run(carry) -> carry`, fed its own output."""
     t0 = time.perf_counter()
@@ -64,7 +68,7 @@ def _timed(run, carry, repeats: int, steps: int, batch: int) -> tuple[float, flo
         holder["c"] = run(holder["c"])
         jax.block_until_ready(holder["c"])
 
-    median, _ = time_call(once, repeats)
+    median, _ = time_call(once, repeats, CLOCK)
     return compile_s, batch * steps / median
 
 
@@ -83,9 +87,11 @@ def measure_reference(batch: int, steps: int, repeats: int) -> dict:
     return {"batch": batch, "what": "reference quad, bare mjx.step", "compile_s": compile_s, "steps_per_s": sps}
 
 
-def measure_drone(batch: int, steps: int, repeats: int) -> dict:
+def measure_drone(batch: int, steps: int, repeats: int, substep: str = "lean") -> dict:
     """Our drone's `control_step` alone (its physics substeps), random actions, no racing logic."""
     drone = Drone(DroneParams())
+    if substep == "mjx":
+        full_mjx_substep(drone)
     d0 = mjx.make_data(drone.model)
     d0 = d0.replace(qpos=d0.qpos.at[2].set(50.0))
     data = jax.vmap(lambda _: d0)(jnp.arange(batch))
@@ -102,17 +108,18 @@ def measure_drone(batch: int, steps: int, repeats: int) -> dict:
 
     compile_s, sps = _timed(jax.jit(run, donate_argnums=0), (data, thrust, jax.random.PRNGKey(1)),
                             repeats, steps, batch)
-    return {"batch": batch, "what": "Drone.control_step alone", "compile_s": compile_s, "steps_per_s": sps}
+    return {"batch": batch, "what": f"Drone.control_step alone ({substep} substep)", "compile_s": compile_s,
+            "steps_per_s": sps}
 
 
-def full_mjx_substep(env) -> None:
-    """Make the env's drone step its physics with the whole `mjx.step` (the before)."""
-    spec = mujoco.MjSpec.from_string(build_mjcf(env.params, visual=False))
+def full_mjx_substep(drone: Drone) -> None:
+    """Make the drone step its physics with the whole `mjx.step` (the before)."""
+    spec = mujoco.MjSpec.from_string(build_mjcf(drone.params, visual=False))
     spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     full = mjx.put_model(spec.compile())
     # The rotors arrive as a body wrench in xfrc_applied: zero controls keep the motors (whose
     # transmission and actuation mjx.step still computes) from adding a second thrust.
-    env.drone.physics_step = lambda d: mjx.step(full, d.replace(ctrl=jnp.zeros_like(d.ctrl)))
+    drone.physics_step = lambda d: mjx.step(full, d.replace(ctrl=jnp.zeros_like(d.ctrl)))
 
 
 def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, render_geoms: bool = False,
@@ -124,7 +131,7 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
         env.drone.model = mjx.put_model(mj_model(env.params, visual=True))
         env._data0 = mjx.make_data(env.drone.model)
     if substep == "mjx":
-        full_mjx_substep(env)
+        full_mjx_substep(env.drone)
     nets, params = make_networks(env.observation_size, env.action_size, (256, 256), jax.random.PRNGKey(1), -0.5)
     policy_fn = make_policy_fn(nets)
     step = jax.vmap(env.step)
@@ -156,31 +163,41 @@ def main() -> None:
     p.add_argument("--policy", action="store_true", help="MLP policy in the loop")
     p.add_argument("--stage", type=int, default=0)
     p.add_argument("--render-geoms", action="store_true", help="step the model with its render geoms (the old physics model)")
-    p.add_argument("--substep", choices=("lean", "mjx"), default="lean",
-                   help="the env's physics substep: the lean one of envs/drone.py, or the full mjx.step")
+    p.add_argument("--substep", choices=("lean", "mjx"), nargs="+", default=["lean"],
+                   help="the env's physics substep(s), each measured: the lean one of envs/drone.py, "
+                        "or the full mjx.step")
+    p.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
+                   help="wall time, or this process's CPU time (steadier on a shared CPU)")
     p.add_argument("--reference", action="store_true",
                    help="also time the bare-mjx.step reference quad and Drone.control_step alone; print ratios")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     info = device_info()
+    global CLOCK
+    CLOCK = CLOCKS[args.clock]
     rows, ratios = [], []
     for b in args.batch:
-        env_row = measure(b, args.steps, args.repeats, args.policy, args.stage, args.render_geoms, args.substep)
-        rows.append(env_row)
+        env_rows = {sub: measure(b, args.steps, args.repeats, args.policy, args.stage, args.render_geoms, sub)
+                    for sub in args.substep}
+        rows += env_rows.values()
         if args.reference:
-            ref, drone = measure_reference(b, args.steps, args.repeats), measure_drone(b, args.steps, args.repeats)
-            rows += [drone, ref]
-            ratios.append({"batch": b, "env_per_s": env_row["steps_per_s"], "physics_per_s": drone["steps_per_s"],
-                           "reference_per_s": ref["steps_per_s"],
-                           "env/ref": env_row["steps_per_s"] / ref["steps_per_s"],
-                           "physics/ref": drone["steps_per_s"] / ref["steps_per_s"]})
+            drones = {sub: measure_drone(b, args.steps, args.repeats, sub) for sub in args.substep}
+            ref = measure_reference(b, args.steps, args.repeats)
+            rows += [*drones.values(), ref]
+            for sub in args.substep:
+                env_sps, phys_sps = env_rows[sub]["steps_per_s"], drones[sub]["steps_per_s"]
+                ratios.append({"batch": b, "substep": sub, "env_per_s": env_sps, "physics_per_s": phys_sps,
+                               "reference_per_s": ref["steps_per_s"], "env/ref": env_sps / ref["steps_per_s"],
+                               "physics/ref": phys_sps / ref["steps_per_s"]})
     print(f"env throughput on {info['device']} ({info['backend']}), jax {info['jax']}, mujoco {info['mujoco']}")
-    print("steps_per_s: control steps (50 Hz, 4 physics substeps each) per second over the whole batch")
+    print(f"steps_per_s: control steps (50 Hz, 4 physics substeps each) per second over the whole batch "
+          f"({args.clock} clock, median of {args.repeats})")
     print_table(rows, ["batch", "what", "geoms", "compile_s", "steps_per_s", "ms_per_step", "peak_mem_MiB"])
     if ratios:
         print("\nenv / reference (control steps/s; reference = minimal free-body quad, bare mjx.step x4, "
               "no racing logic; physics = Drone.control_step alone):")
-        print_table(ratios, ["batch", "env_per_s", "physics_per_s", "reference_per_s", "env/ref", "physics/ref"])
+        print_table(ratios, ["batch", "substep", "env_per_s", "physics_per_s", "reference_per_s", "env/ref",
+                             "physics/ref"])
     write_json(args.json, {"bench": "env_throughput", "info": info, "args": vars(args), "rows": rows,
                            "ratios": ratios})
 
