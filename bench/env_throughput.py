@@ -15,13 +15,14 @@ lean substep in envs/drone.py).
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import mujoco
 
-from bench.common import device_info, peak_memory_bytes, print_table, time_call, write_json
+from bench.common import device_info, peak_memory_bytes, print_table, write_json
 from mujoco import mjx
 
 from icarus_jax.envs import make_env
@@ -49,30 +50,42 @@ def reference_mjcf(params: DroneParams = DroneParams()) -> str:
 
 
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
-CLOCK = CLOCKS["wall"]
 
 
-def _timed(run, carry, repeats: int, steps: int, batch: int) -> tuple[float, float]:
-    """(compile s, control steps/s) of `run(carry) -> carry`, fed its own output."""
-    t0 = time.perf_counter()
-    carry = run(carry)
-    jax.block_until_ready(carry)
-    compile_s = time.perf_counter() - t0
-    # A second warm-up call: MJX's output data may differ from a fresh `make_data` in weak
-    # types, which makes the call fed its own output trace and compile once more.
-    carry = run(carry)
-    jax.block_until_ready(carry)
-    holder = {"c": carry}
+class Timed:
+    """One compiled `run(carry) -> carry` (fed its own output) and its timings."""
 
-    def once():
-        holder["c"] = run(holder["c"])
-        jax.block_until_ready(holder["c"])
+    def __init__(self, row: dict, run, carry, steps: int, batch: int):
+        t0 = time.perf_counter()
+        carry = run(carry)
+        jax.block_until_ready(carry)
+        row["compile_s"] = time.perf_counter() - t0
+        # A second warm-up call: MJX's output data may differ from a fresh `make_data` in weak
+        # types, which makes the call fed its own output trace and compile once more.
+        self.carry = jax.block_until_ready(run(carry))
+        self.row, self.run, self.work, self.times = row, run, batch * steps, []
 
-    median, _ = time_call(once, repeats, CLOCK)
-    return compile_s, batch * steps / median
+    def once(self, clock) -> None:
+        t0 = clock()
+        self.carry = jax.block_until_ready(self.run(self.carry))
+        self.times.append(clock() - t0)
+
+    def finish(self) -> dict:
+        self.row["steps_per_s"] = self.work / statistics.median(self.times)
+        self.row["best_steps_per_s"] = self.work / min(self.times)
+        self.row["ms_per_step"] = 1e3 * self.row["batch"] / self.row["steps_per_s"]
+        return self.row
 
 
-def measure_reference(batch: int, steps: int, repeats: int) -> dict:
+def time_round_robin(variants: list[Timed], repeats: int, clock) -> list[dict]:
+    """Time the variants in turns, `repeats` rounds: load from other work hits them alike."""
+    for _ in range(repeats):
+        for v in variants:
+            v.once(clock)
+    return [v.finish() for v in variants]
+
+
+def measure_reference(batch: int, steps: int) -> Timed:
     """Bare `mjx.step` of the reference quad, `substeps` per control step, near hover."""
     params = DroneParams()
     model = mjx.put_model(mujoco.MjModel.from_xml_string(reference_mjcf(params)))
@@ -83,11 +96,11 @@ def measure_reference(batch: int, steps: int, repeats: int) -> dict:
     def run(data):
         return jax.lax.scan(lambda d, _: (step(d), None), data, None, length=steps * params.substeps)[0]
 
-    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), data, repeats, steps, batch)
-    return {"batch": batch, "what": "reference quad, bare mjx.step", "compile_s": compile_s, "steps_per_s": sps}
+    return Timed({"batch": batch, "what": "reference quad, bare mjx.step"}, jax.jit(run, donate_argnums=0), data,
+                 steps, batch)
 
 
-def measure_drone(batch: int, steps: int, repeats: int, substep: str = "lean") -> dict:
+def measure_drone(batch: int, steps: int, substep: str = "lean") -> Timed:
     """Our drone's `control_step` alone (its physics substeps), random actions, no racing logic."""
     drone = Drone(DroneParams())
     if substep == "mjx":
@@ -106,10 +119,8 @@ def measure_drone(batch: int, steps: int, repeats: int, substep: str = "lean") -
             return (d, t, k), None
         return jax.lax.scan(body, carry, None, length=steps)[0]
 
-    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), (data, thrust, jax.random.PRNGKey(1)),
-                            repeats, steps, batch)
-    return {"batch": batch, "what": f"Drone.control_step alone ({substep} substep)", "compile_s": compile_s,
-            "steps_per_s": sps}
+    return Timed({"batch": batch, "what": f"Drone.control_step alone ({substep} substep)"},
+                 jax.jit(run, donate_argnums=0), (data, thrust, jax.random.PRNGKey(1)), steps, batch)
 
 
 def full_mjx_substep(drone: Drone) -> None:
@@ -122,8 +133,8 @@ def full_mjx_substep(drone: Drone) -> None:
     drone.physics_step = lambda d: mjx.step(full, d.replace(ctrl=jnp.zeros_like(d.ctrl)))
 
 
-def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, render_geoms: bool = False,
-            substep: str = "lean") -> dict:
+def measure(batch: int, steps: int, policy: bool, stage: int, render_geoms: bool = False,
+            substep: str = "lean") -> Timed:
     env = make_env()
     if render_geoms:
         # The physics model before it dropped the ~50 render-only geoms: same bodies, joint,
@@ -149,10 +160,11 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
 
     state = jax.jit(jax.vmap(lambda k: env.reset(k, stage)))(jax.random.split(jax.random.PRNGKey(0), batch))
     state = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
-    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), (state, jax.random.PRNGKey(2)), repeats, steps, batch)
-    return {"batch": batch, "what": f"env ({substep} substep{', policy' if policy else ''})", "policy": policy,
-            "geoms": env.drone.model.ngeom, "compile_s": compile_s, "steps_per_s": sps,
-            "ms_per_step": 1e3 * batch / sps, "peak_mem_MiB": (peak_memory_bytes() or 0) / 2**20 or None}
+    row = {"batch": batch, "what": f"env ({substep} substep{', policy' if policy else ''})", "policy": policy,
+           "geoms": env.drone.model.ngeom}
+    timed = Timed(row, jax.jit(run, donate_argnums=0), (state, jax.random.PRNGKey(2)), steps, batch)
+    row["peak_mem_MiB"] = (peak_memory_bytes() or 0) / 2**20 or None
+    return timed
 
 
 def main() -> None:
@@ -173,26 +185,22 @@ def main() -> None:
     p.add_argument("--json", default=None)
     args = p.parse_args()
     info = device_info()
-    global CLOCK
-    CLOCK = CLOCKS[args.clock]
     rows, ratios = [], []
     for b in args.batch:
-        env_rows = {sub: measure(b, args.steps, args.repeats, args.policy, args.stage, args.render_geoms, sub)
-                    for sub in args.substep}
-        rows += env_rows.values()
-        if args.reference:
-            drones = {sub: measure_drone(b, args.steps, args.repeats, sub) for sub in args.substep}
-            ref = measure_reference(b, args.steps, args.repeats)
-            rows += [*drones.values(), ref]
-            for sub in args.substep:
-                env_sps, phys_sps = env_rows[sub]["steps_per_s"], drones[sub]["steps_per_s"]
-                ratios.append({"batch": b, "substep": sub, "env_per_s": env_sps, "physics_per_s": phys_sps,
-                               "reference_per_s": ref["steps_per_s"], "env/ref": env_sps / ref["steps_per_s"],
-                               "physics/ref": phys_sps / ref["steps_per_s"]})
+        envs = {sub: measure(b, args.steps, args.policy, args.stage, args.render_geoms, sub) for sub in args.substep}
+        drones = {sub: measure_drone(b, args.steps, sub) for sub in args.substep} if args.reference else {}
+        ref = [measure_reference(b, args.steps)] if args.reference else []
+        rows += time_round_robin([*envs.values(), *drones.values(), *ref], args.repeats, CLOCKS[args.clock])
+        for sub in drones:
+            env_sps, phys_sps, ref_sps = (envs[sub].row["steps_per_s"], drones[sub].row["steps_per_s"],
+                                          ref[0].row["steps_per_s"])
+            ratios.append({"batch": b, "substep": sub, "env_per_s": env_sps, "physics_per_s": phys_sps,
+                           "reference_per_s": ref_sps, "env/ref": env_sps / ref_sps, "physics/ref": phys_sps / ref_sps})
     print(f"env throughput on {info['device']} ({info['backend']}), jax {info['jax']}, mujoco {info['mujoco']}")
     print(f"steps_per_s: control steps (50 Hz, 4 physics substeps each) per second over the whole batch "
-          f"({args.clock} clock, median of {args.repeats})")
-    print_table(rows, ["batch", "what", "geoms", "compile_s", "steps_per_s", "ms_per_step", "peak_mem_MiB"])
+          f"({args.clock} clock; median and best of {args.repeats} calls, the variants of a batch timed in turns)")
+    print_table(rows, ["batch", "what", "geoms", "compile_s", "steps_per_s", "best_steps_per_s", "ms_per_step",
+                       "peak_mem_MiB"])
     if ratios:
         print("\nenv / reference (control steps/s; reference = minimal free-body quad, bare mjx.step x4, "
               "no racing logic; physics = Drone.control_step alone):")

@@ -5,8 +5,8 @@
     python -m bench.profile_step --trace /tmp/trace --xla-dump /tmp/xla
 
 Every part is its own jitted function at the iteration's batch size, timed as the median of
-repeated calls after a warm-up call (compile excluded), and compared with the whole fused
-iteration (train/step.py's chunk). The parts:
+repeated calls after a warm-up call (compile excluded; all parts timed in turns, so load from
+other work hits them alike), and compared with the whole fused iteration (train/step.py's chunk). The parts:
 
   physics        `Drone.control_step` (its 4 physics substeps) vmapped over the envs, x unroll
   env logic      `env.step` with the physics replaced by a no-op: motor/wind bookkeeping, gate
@@ -62,17 +62,22 @@ def _args() -> argparse.Namespace:
 CLOCK: Callable[[], float] = time.perf_counter
 
 
-def _median_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
-    """(first call s, i.e. compile + run, wall; median ms of the next `repeats` calls). `fn` blocks."""
+def _first_call_s(fn: Callable[[], Any]) -> float:
+    """Wall time of the first call (trace, compile, run). `fn` blocks."""
     t0 = time.perf_counter()
     fn()
-    first = time.perf_counter() - t0
-    times = []
+    return time.perf_counter() - t0
+
+
+def _round_robin_ms(fns: list[Callable[[], Any]], repeats: int) -> list[float]:
+    """Median ms per call of each fn, timed in turns (`repeats` rounds): other load hits all alike."""
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = CLOCK()
-        fn()
-        times.append(CLOCK() - t0)
-    return first, 1e3 * statistics.median(times)
+        for fn, ts in zip(fns, times):
+            t0 = CLOCK()
+            fn()
+            ts.append(CLOCK() - t0)
+    return [1e3 * statistics.median(ts) for ts in times]
 
 
 def main() -> None:
@@ -97,7 +102,7 @@ def main() -> None:
     from icarus_jax.train.loop import env_for
     from icarus_jax.train.losses import Batch, ppo_loss
     from icarus_jax.train.networks import sample_action
-    from icarus_jax.train.step import build, init_train_state, make_train_chunk
+    from icarus_jax.train.step import build, init_train_state, make_train_chunk, unalias
 
     base = PRESETS[args.preset]
     overrides = {k: v for k, v in dict(num_envs=args.envs, unroll_length=args.unroll,
@@ -112,12 +117,13 @@ def main() -> None:
     key = jax.random.PRNGKey(1)
     state0 = ts.env_state
     rows: list[dict] = []
+    calls_of: list[Callable[[], Any]] = []
 
     def add(part: str, calls: int, fn: Callable[[], Any]) -> None:
-        first, ms = _median_ms(fn, args.repeats)
-        rows.append({"part": part, "calls_per_iter": calls, "ms_per_call": ms, "ms_per_iter": ms * calls,
-                     "first_call_s": first})
-        print(f"  {part:<12} {ms:10.3f} ms per call (first call {first:.1f} s)", flush=True)
+        first = _first_call_s(fn)
+        rows.append({"part": part, "calls_per_iter": calls, "first_call_s": first})
+        calls_of.append(fn)
+        print(f"  compiled {part:<12} (first call {first:.1f} s)", flush=True)
 
     def blocking(jitted, *xs):
         return lambda: jax.block_until_ready(jitted(*xs))
@@ -219,15 +225,18 @@ def main() -> None:
 
     # -- the whole fused iteration ------------------------------------------------------------
     chunk = make_train_chunk(cfg, env, iterations=args.chunk)
-    holder = {"ts": ts}  # last user of ts: the chunk donates it
+    holder = {"ts": unalias(ts)}  # its own buffers: the chunk donates them, the parts keep theirs
 
     def fused():
         holder["ts"], metrics = chunk(holder["ts"])
         jax.block_until_ready(metrics)
 
-    first, ms = _median_ms(fused, args.repeats)
-    whole = ms / args.chunk
-    print(f"  {'fused':<12} {whole:10.3f} ms per iteration (first call {first:.1f} s)", flush=True)
+    first = _first_call_s(fused)
+    print(f"  compiled {'fused':<12} (first call {first:.1f} s); timing all in turns", flush=True)
+    *per_call, fused_ms = _round_robin_ms([*calls_of, fused], args.repeats)
+    for r, ms in zip(rows, per_call):
+        r["ms_per_call"], r["ms_per_iter"] = ms, ms * r["calls_per_iter"]
+    whole = fused_ms / args.chunk
     if args.trace:
         with jax.profiler.trace(args.trace):
             fused()
@@ -249,7 +258,7 @@ def main() -> None:
           f"median of {args.repeats} calls, {args.clock} clock; fused: {n / (whole / 1e3):,.0f} env steps/s")
     _print(rows)
     print("sum of parts = physics + env logic + policy + 2 x value + gae + ppo update + curriculum "
-          "(env step and reset are checks: env step ~ physics + env logic; reset is inside env logic)")
+          "(reset is a check, inside env logic today; with --env-step, env step ~ physics + env logic)")
     write_json(args.json, {"bench": "profile_step", "info": info, "args": vars(args),
                            "config": cfg.to_json(), "rows": rows})
 
