@@ -1,5 +1,8 @@
 """The Track Alpha evaluation harness: 100 seeds in one vmapped call, KPIs, grade, plots and video.
 
+The benchmark's definition is `harness`, flying a policy through it `rollout` (`evaluate`), its
+KPIs and grade `kpis` and `grade`, its JSON, trajectories and table `report`.
+
 Names are imported lazily, so `import icarus_jax.eval` pulls in neither JAX nor MuJoCo: the CLI
 must choose MuJoCo's headless OpenGL backend before MuJoCo is first imported.
 """
@@ -11,11 +14,14 @@ from typing import Any
 
 _EXPORTS = {
     "harness": (
-        "COURSES", "EvalResult", "GATE_SIZE_M", "HARNESS_VERSION", "HEIGHT_M", "MAX_STEPS",
-        "N_EPISODES_DEFAULT", "N_GATES", "RADIUS_M", "RANDOM_COURSE_STAGE", "RANDOM_SEED_BASE",
-        "SEED_BASE", "TRACK_ALPHA_STAGE", "evaluate", "kpi_table", "load_trajectories",
-        "make_eval_env", "results_dict", "results_path_for", "write_results", "write_trajectories",
+        "COURSES", "GATE_SIZE_M", "HARNESS_VERSION", "HEIGHT_M", "MAX_STEPS", "N_EPISODES_DEFAULT",
+        "N_GATES", "RADIUS_M", "RANDOM_COURSE_STAGE", "RANDOM_SEED_BASE", "SEED_BASE",
+        "TRACK_ALPHA_STAGE", "make_eval_env",
     ),
+    "rollout": ("evaluate",),
+    "kpis": ("EvalResult", "summarize"),
+    "report": ("kpi_table", "load_trajectories", "results_dict", "results_path_for", "write_results",
+               "write_trajectories"),
     "grade": ("GRADE_STRINGS", "grade", "grade_letter", "rank_key"),
     "pilot": ("PilotGains", "gains_for_course", "scripted_policy"),
     "plots": ("plot_gate_reach", "plot_trajectories"),

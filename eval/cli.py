@@ -134,7 +134,8 @@ def _run(args: argparse.Namespace) -> int:
     configure_headless_gl()
     configure()  # compilation cache, quiet MJX import (after the GL choice: it imports mujoco)
 
-    from icarus_jax.eval import harness
+    from icarus_jax.eval import harness, report
+    from icarus_jax.eval.rollout import evaluate
 
     if args.pilot == "scripted":
         from icarus_jax.eval.pilot import as_arrays, gains_for_course, scripted_policy
@@ -153,22 +154,22 @@ def _run(args: argparse.Namespace) -> int:
     record = any(x is not None for x in (args.trajectories, args.plot, args.video))
     t0 = time.perf_counter()
     try:
-        result = harness.evaluate(
+        result = evaluate(
             policy_fn, params, episodes=args.episodes or harness.N_EPISODES_DEFAULT, course=args.course,
             max_steps=args.max_steps or harness.MAX_STEPS, action_mode=action_mode, trajectories=record)
     except ValueError as err:
         raise CliError(str(err)) from err
     wall = time.perf_counter() - t0
     print(f"policy: {label}")
-    print(harness.kpi_table(result))
+    print(report.kpi_table(result))
     print(f"evaluated in {wall:.1f} s (compile {result.timing['compile_s']:.1f} s, "
           f"run {result.timing['run_s']:.1f} s)")
 
     try:
         if args.json:
-            print(f"wrote {harness.write_results(result, args.json, checkpoint=checkpoint, config=config)}")
+            print(f"wrote {report.write_results(result, args.json, checkpoint=checkpoint, config=config)}")
         if args.trajectories:
-            print(f"wrote {harness.write_trajectories(result, args.trajectories)}")
+            print(f"wrote {report.write_trajectories(result, args.trajectories)}")
         if args.plot:
             from icarus_jax.eval.plots import companion_path, plot_gate_reach, plot_trajectories
             print(f"wrote {plot_trajectories(result, args.plot)}")

@@ -14,7 +14,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from icarus_jax.envs.drone import GATE_FRAME_WIDTH_M
-from icarus_jax.eval.harness import EvalResult
+from icarus_jax.eval.kpis import EvalResult
 
 OUTCOME_COLOURS = {"completed": "tab:green", "crashed": "tab:red", "timed out": "tab:orange"}
 GATE_COLOUR = "black"

@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from icarus_jax.eval import harness
+from icarus_jax.eval import harness, rollout
+from icarus_jax.eval.kpis import EvalResult
 from icarus_jax.eval.grade import grade as grade_of
 from icarus_jax.eval.grade import rank_key
 
@@ -54,7 +55,7 @@ def validation_sets(episodes: int) -> tuple[EpisodeSet, ...]:
     return tuple(EpisodeSet(course, base, episodes) for course, base in VALIDATION_SEED_BASE.items())
 
 
-def pooled_kpis(results: Sequence[harness.EvalResult]) -> dict[str, Any]:
+def pooled_kpis(results: Sequence[EvalResult]) -> dict[str, Any]:
     """One KPI dict over several validation results, for `rank_key`: rates over all episodes,
     grade of those rates, and the Track Alpha set's mean lap time (laps of different courses do
     not average into one number)."""
@@ -74,7 +75,7 @@ def validate(policy_fn: harness.PolicyFn, params: Any, *, episodes: int, action_
 
     `max_steps` shorter than the benchmark's 2000 is for tests."""
     sets = validation_sets(episodes)
-    results = [harness.evaluate(policy_fn, params, episodes=s.episodes, course=s.course,
+    results = [rollout.evaluate(policy_fn, params, episodes=s.episodes, course=s.course,
                                 seed_base=s.seed_base, action_mode=action_mode, max_steps=max_steps)
                for s in sets]
     return {
@@ -90,7 +91,7 @@ def evaluate_for_selection(policy_fn: harness.PolicyFn, params: Any, *,
                            max_steps: int = harness.MAX_STEPS) -> dict[str, Any]:
     """The benchmark's results document (for the logs) with the validation scores that choose
     checkpoints under `validation`."""
-    benchmark = harness.evaluate(policy_fn, params, episodes=episodes, action_mode=action_mode,
+    benchmark = rollout.evaluate(policy_fn, params, episodes=episodes, action_mode=action_mode,
                                  max_steps=max_steps)
     validation = validate(policy_fn, params, episodes=episodes, action_mode=action_mode, max_steps=max_steps)
     return {**dict(benchmark), "validation": validation}

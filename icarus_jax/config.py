@@ -165,9 +165,18 @@ RESUME_FIXED = {
 }
 
 
-def config_hash(config: TrainConfig) -> str:
-    """Short stable hash of the resolved config (names the run's settings in results)."""
-    blob = json.dumps(config.to_json(), sort_keys=True).encode()
+def jsonable_config(config: Any) -> Any:
+    """A config as JSON data: a dataclass (TrainConfig, a stage) as its dict, anything else as is."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return dataclasses.asdict(config)
+    return config
+
+
+def config_hash(config: Any) -> str:
+    """The one short stable hash of a config (a TrainConfig, another dataclass or a JSON-able
+    mapping): names a run's settings in results.json and a policy's in the eval JSON, so a run and
+    an evaluation of its policy (whose policy.json holds the same dict) get the same hash."""
+    blob = json.dumps(jsonable_config(config), sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
 
 

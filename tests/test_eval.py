@@ -18,7 +18,8 @@ import pytest
 
 from icarus_jax.envs.course import track_alpha
 from icarus_jax.envs.drone import DroneParams
-from icarus_jax.eval import cli, harness, video
+from icarus_jax.config import config_hash
+from icarus_jax.eval import cli, harness, report, rollout, video
 from icarus_jax.eval.grade import GRADE_STRINGS, grade, grade_letter, rank_key
 from icarus_jax.eval.pilot import TRACK_ALPHA_GAINS, as_arrays, scripted_policy
 
@@ -79,7 +80,7 @@ def test_rank_key_orders_grade_then_completion_then_lap_time():
 @pytest.fixture(scope="module")
 def pilot():
     """The scripted pilot on the first 8 Track Alpha seeds, with trajectories (one compile)."""
-    return harness.evaluate(scripted_policy, as_arrays(TRACK_ALPHA_GAINS), episodes=PILOT_EPISODES,
+    return rollout.evaluate(scripted_policy, as_arrays(TRACK_ALPHA_GAINS), episodes=PILOT_EPISODES,
                             max_steps=PILOT_STEPS, trajectories=True)
 
 
@@ -95,11 +96,11 @@ def constant_policy(params, obs):
 @pytest.fixture(scope="module")
 def constant_results():
     """Hover and motors-off over all 100 Track Alpha seeds: one compile serves both."""
-    compiled_before = len(harness._COMPILED)
-    hover = harness.evaluate(constant_policy, jnp.float32(0.0), max_steps=CONSTANT_STEPS)
-    floor = harness.evaluate(constant_policy, jnp.float32(-1.0), max_steps=CONSTANT_STEPS)
+    compiled_before = rollout.compiled_count()
+    hover = rollout.evaluate(constant_policy, jnp.float32(0.0), max_steps=CONSTANT_STEPS)
+    floor = rollout.evaluate(constant_policy, jnp.float32(-1.0), max_steps=CONSTANT_STEPS)
     return {"hover": hover, "floor": floor, "traces": TRACES["constant"],
-            "compiled": len(harness._COMPILED) - compiled_before}
+            "compiled": rollout.compiled_count() - compiled_before}
 
 
 # -- one compiled call ----------------------------------------------------------------------------
@@ -116,10 +117,10 @@ def test_all_100_episodes_run_in_one_compiled_call(constant_results):
 
 def test_new_gains_reuse_the_compiled_pilot(pilot):
     faster = as_arrays(TRACK_ALPHA_GAINS.replace(cruise_speed_mps=10.0))
-    before = len(harness._COMPILED)
-    again = harness.evaluate(scripted_policy, faster, episodes=PILOT_EPISODES, max_steps=PILOT_STEPS,
+    before = rollout.compiled_count()
+    again = rollout.evaluate(scripted_policy, faster, episodes=PILOT_EPISODES, max_steps=PILOT_STEPS,
                              trajectories=True)
-    assert again.timing["compile_s"] == 0.0 and len(harness._COMPILED) == before
+    assert again.timing["compile_s"] == 0.0 and rollout.compiled_count() == before
     assert again.kpis["mean_lap_time_s"] != pilot.kpis["mean_lap_time_s"]
 
 
@@ -178,8 +179,8 @@ def _recount_gates(positions, steps, gate_pos, gate_yaw, gate_size, n_gates, rad
 
 
 def test_gate_counts_agree_with_an_independent_recount(pilot, tmp_path):
-    path = harness.write_trajectories(pilot, tmp_path / "alpha.npz")
-    saved = harness.load_trajectories(path)
+    path = report.write_trajectories(pilot, tmp_path / "alpha.npz")
+    saved = report.load_trajectories(path)
     assert saved["positions"].shape == (PILOT_EPISODES, PILOT_STEPS + 1, 3)
     np.testing.assert_allclose(saved["positions"][:, 0], saved["start_pos"], atol=1e-6)
     radius = DroneParams().radius_m
@@ -221,13 +222,13 @@ def _strict(text):
 
 
 def test_results_json_is_versioned_and_complete(pilot, tmp_path):
-    path = harness.write_results(pilot, tmp_path / "eval.json", checkpoint="runs/x/best",
+    path = report.write_results(pilot, tmp_path / "eval.json", checkpoint="runs/x/best",
                                  config={"lr": 3e-4})
     doc = _strict((tmp_path / "eval.json").read_text(encoding="utf-8"))
     assert path.endswith("eval.json")
     assert doc["harness_version"] == harness.HARNESS_VERSION == "1.0"
     assert doc["checkpoint"] == "runs/x/best"
-    assert doc["config_hash"] == harness.config_hash({"lr": 3e-4}) != harness.config_hash({"lr": 1e-4})
+    assert doc["config_hash"] == config_hash({"lr": 3e-4}) != config_hash({"lr": 1e-4})
     assert doc["kpis"]["grade"] == pilot.kpis["grade"]
     assert doc["kpis"]["completion_rate"] == pilot.kpis["completion_rate"]
     assert len(doc["per_gate"]) == 10 and len(doc["episodes"]) == PILOT_EPISODES
@@ -370,7 +371,7 @@ def test_periodic_evaluation_records_benchmark_and_validation(constant_results, 
         calls.append((course, seed_base, episodes, max_steps))
         return constant_results["hover" if seed_base in (None, 100_000) else "floor"]
 
-    monkeypatch.setattr(harness, "evaluate", fake_evaluate)
+    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
     doc = selection.evaluate_for_selection(constant_policy, jnp.float32(0.0), episodes=100)
     assert calls == [("track_alpha", None, 100, 2000), ("track_alpha", 100_000, 100, 2000),
                      ("random", 200_000, 100, 2000)]

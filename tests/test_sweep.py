@@ -147,7 +147,7 @@ def test_callbacks_get_each_chunk_once_per_seed(runs):
 
 def test_sweep_evaluation_scores_each_seed_as_the_harness_does(runs):
     # The vmapped periodic evaluation of seed k against the harness's own call on seed k's policy.
-    from icarus_jax.eval.harness import evaluate
+    from icarus_jax.eval.rollout import evaluate
 
     for seed in SEEDS:
         d = seed_dir(runs["root"] / "sweep", seed)

@@ -21,7 +21,9 @@ import jax
 import jax.numpy as jnp
 
 from icarus_jax.config import TrainConfig
-from icarus_jax.eval.harness import MAX_STEPS, _rollout_fn, default_seed_base, make_eval_env, summarize
+from icarus_jax.eval.harness import MAX_STEPS, default_seed_base, make_eval_env
+from icarus_jax.eval.kpis import summarize
+from icarus_jax.eval.rollout import rollout_fn
 from icarus_jax.eval.selection import SELECTION_RULE, pooled_kpis, validation_sets
 from icarus_jax.envs.observation import OBS_SIZE
 from icarus_jax.train.networks import make_networks, make_policy_fn
@@ -46,7 +48,7 @@ class PeriodicEvaluator:
         self.envs, self._rollouts = {}, {}
         for name in dict.fromkeys(c for c, _ in self.sets):
             self.envs[name] = make_eval_env(name, max_steps, config.action_mode)
-            rollout = _rollout_fn(self.envs[name], make_policy_fn(nets), max_steps, False)
+            rollout = rollout_fn(self.envs[name], make_policy_fn(nets), max_steps, False)
             self._rollouts[name] = rollout if n_seeds is None else jax.vmap(rollout, in_axes=(0, None))
         self.env = self.envs[course]
         self.seeds = self.seed_base + jnp.arange(config.eval_episodes, dtype=jnp.uint32)
