@@ -29,7 +29,9 @@ from mujoco import mjx
 from icarus_jax.envs import make_env
 from icarus_jax.envs.drone import Drone, DroneParams, DynamicsScale, build_mjcf, mj_model
 from icarus_jax.envs.wrappers import AutoResetWrapper, default_pool_size, pool_reuse
-from icarus_jax.train.networks import make_networks, make_policy_fn
+from icarus_jax.config import TrainConfig
+from icarus_jax.train.networks import DeterministicPolicy
+from icarus_jax.train.policy import networks_for
 
 
 def reference_mjcf(params: DroneParams = DroneParams()) -> str:
@@ -130,8 +132,8 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
         full_mjx_substep(env)
     pool = default_pool_size(batch, steps) if pool_fraction is None else max(1, round(batch * pool_fraction))
     wrapper = AutoResetWrapper(env, pool)
-    nets, params = make_networks(env.observation_size, env.action_size, (256, 256), jax.random.PRNGKey(1), -0.5)
-    policy_fn = make_policy_fn(nets)
+    nets, params = networks_for(TrainConfig(), jax.random.PRNGKey(1))  # the default preset's [256, 256]
+    policy_fn = DeterministicPolicy(nets)
     step = wrapper.step
 
     def run(carry):

@@ -91,9 +91,9 @@ def build_gates(stage: StageTable, key: jax.Array) -> Course:
     height = jnp.full(MAX_GATES, stage.height)
     # straight: along +x; slalom: alternating y offsets; both face +x.
     straight = jnp.stack([stage.spacing * (i + 1), zeros, height], -1)
-    slalom = straight.at[:, 1].set(stage.lateral * jnp.where(i % 2 == 0, 1.0, -1.0))
-    # random: a walk of `spacing` steps turning up to `lateral` degrees per gate.
-    max_turn = stage.lateral * jnp.pi / 180
+    slalom = straight.at[:, 1].set(stage.lateral_m * jnp.where(i % 2 == 0, 1.0, -1.0))
+    # random: a walk of `spacing` steps turning up to `max_turn_deg` per gate.
+    max_turn = stage.max_turn_deg * jnp.pi / 180
     turns = jax.random.uniform(k_turn, (MAX_GATES,), minval=-max_turn, maxval=max_turn)
     heading = jnp.cumsum(turns.at[0].set(turns[0] * 0.5))
     steps = stage.spacing * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)

@@ -215,9 +215,10 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
     )
 
 
-def yaw_to_quat(yaw: jax.Array) -> jax.Array:
-    """Quaternion (w, x, y, z) of a rotation by `yaw` rad about world z."""
-    return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)], -1)
+def yaw_to_quat(yaw: jax.Array, xp=jnp) -> jax.Array:
+    """Quaternion (w, x, y, z) of a rotation by `yaw` rad about world z; `xp=np` on the host
+    (the video's gate poses), jax.numpy by default."""
+    return xp.stack([xp.cos(yaw / 2), xp.zeros_like(yaw), xp.zeros_like(yaw), xp.sin(yaw / 2)], -1)
 
 
 def euler_from_mat(r: jax.Array) -> jax.Array:

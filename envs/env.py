@@ -18,6 +18,8 @@ What `State.info` holds:
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
@@ -262,9 +264,7 @@ class RacingEnv(Env):
         return data, race, obs, reward, outcome, terms
 
 
-def make_env(stages: tuple[StageConfig, ...] = DEFAULT_STAGES, action_mode: ActionMode | str = "ctbr",
-             drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
-             max_episode_steps: int = 1000) -> RacingEnv:
-    """Build the racing env (MJX model put on the device once)."""
-    return RacingEnv(stages=stages, action_mode=action_mode, drone=drone, reward=reward,
-                     max_episode_steps=max_episode_steps)
+def make_env(**kwargs: Any) -> RacingEnv:
+    """Build the racing env (MJX model put on the device once); the keywords and their defaults
+    are RacingEnv's."""
+    return RacingEnv(**kwargs)

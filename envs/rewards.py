@@ -8,6 +8,9 @@ rate does not change what a second of good flying earns. Event terms (gate, cras
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+from typing import Callable
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -126,8 +129,26 @@ def scaled_crash_penalty(base_crash_penalty: float, gates_passed: jax.Array, tot
     return base_crash_penalty * fraction
 
 
-REWARD_TERMS = ("gate_pass", "progress", "proximity", "heading", "vel_align", "speed",
-                "smoothness", "crash")
+# The terms, in the order they are summed and logged (`reward/<name>`): the one list of their names.
+# Each reads the step's inputs (`shape_reward`'s arguments, plus the drone's speed) as `x`.
+_TERMS: dict[str, Callable[[RewardParams, ScheduledParams, SimpleNamespace], jax.Array]] = {
+    "gate_pass": lambda p, s, x: gate_passage_reward(x.passed, x.is_last, p.w_gate, p.lap_bonus),
+    "progress": lambda p, s, x: progress_reward(x.prev_dist, x.dist, p.w_progress),
+    "proximity": lambda p, s, x: x.dt_s * gate_proximity_bonus(
+        x.drone_pos, x.gate_pos, x.gate_yaw, x.gate_size, p.w_proximity, p.approach_range),
+    "heading": lambda p, s, x: x.dt_s * heading_alignment(x.body_x_world, x.drone_pos, x.gate_pos, p.w_heading),
+    "vel_align": lambda p, s, x: x.dt_s * velocity_alignment_reward(
+        x.velocity, x.drone_pos, x.gate_pos, s.w_vel_align, p.min_speed, p.speed_scale_max),
+    "speed": lambda p, s, x: x.dt_s * progressive_speed_reward(
+        x.velocity, x.drone_pos, x.gate_pos, s.w_forward_speed, s.target_speed, s.w_lateral_drift,
+        s.min_forward_speed),
+    "smoothness": lambda p, s, x: x.dt_s * smoothness_penalty(
+        x.action, x.prev_action, x.prev_prev_action, p.w_action_change, p.w_jerk),
+    "crash": lambda p, s, x: -x.crashed * scaled_crash_penalty(
+        p.base_crash_penalty, x.gates_passed_before, x.n_gates, x.speed, p.crash_speed_scale,
+        p.crash_progress_discount, p.min_penalty_fraction),
+}
+REWARD_TERMS = tuple(_TERMS)
 
 
 def shape_reward(p: RewardParams, s: ScheduledParams, *, dt_s: float, passed: jax.Array,
@@ -141,23 +162,9 @@ def shape_reward(p: RewardParams, s: ScheduledParams, *, dt_s: float, passed: ja
     The geometry terms refer to the gate that was next at the start of the step; on the step that
     passes it, progress is taken against that gate, so passing never looks like moving away.
     """
-    speed = jnp.linalg.norm(velocity)
-    terms = {
-        "gate_pass": gate_passage_reward(passed, is_last, p.w_gate, p.lap_bonus),
-        "progress": progress_reward(prev_dist, dist, p.w_progress),
-        "proximity": dt_s * gate_proximity_bonus(drone_pos, gate_pos, gate_yaw, gate_size,
-                                                 p.w_proximity, p.approach_range),
-        "heading": dt_s * heading_alignment(body_x_world, drone_pos, gate_pos, p.w_heading),
-        "vel_align": dt_s * velocity_alignment_reward(velocity, drone_pos, gate_pos, s.w_vel_align,
-                                                      p.min_speed, p.speed_scale_max),
-        "speed": dt_s * progressive_speed_reward(velocity, drone_pos, gate_pos, s.w_forward_speed,
-                                                 s.target_speed, s.w_lateral_drift, s.min_forward_speed),
-        "smoothness": dt_s * smoothness_penalty(action, prev_action, prev_prev_action,
-                                                p.w_action_change, p.w_jerk),
-        "crash": -crashed * scaled_crash_penalty(p.base_crash_penalty, gates_passed_before, n_gates,
-                                                 speed, p.crash_speed_scale, p.crash_progress_discount,
-                                                 p.min_penalty_fraction),
-    }
+    step = dict(locals())  # exactly the arguments: the terms read them by name
+    x = SimpleNamespace(**step, speed=jnp.linalg.norm(velocity))
+    terms = {name: term(p, s, x) for name, term in _TERMS.items()}
     # After a crash only the penalty counts: no progress or bonus for flying into a frame.
     terms = {k: v if k == "crash" else jnp.where(crashed > 0, 0.0, v) for k, v in terms.items()}
     total = sum(terms.values())

@@ -2,19 +2,22 @@
 
 Stages are plain frozen dataclasses on the host. `stack_stages` turns a tuple of them into one
 `StageTable` of arrays indexed by the stage number inside jit, so a promotion changes data, never
-shapes, and never recompiles.
+shapes, and never recompiles. StageConfig's fields are the one list: the table has a column per
+field, under the same name except the angles it holds in radians (`TABLE_RADIANS`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from icarus_jax.config import field_checker
+from icarus_jax.errors import field_checker
 from icarus_jax.envs.drone import MAX_GATES
 
 
@@ -34,7 +37,8 @@ class StageConfig:
     n_gates: int = 3
     layout: str = "straight"  # "straight" | "slalom" | "random" | "circle"
     spacing: float = 5.0  # m between consecutive gates (circle: the radius is derived from it)
-    lateral: float = 0.0  # m, slalom's alternating y offset; random: max turn per gate in degrees
+    lateral_m: float = 0.0  # slalom: the gates' alternating y offset
+    max_turn_deg: float = 0.0  # random: the walk's largest turn per gate
     height: float = 2.0  # m, nominal gate-centre altitude
     gate_size: float = 1.0  # m, square aperture side
     # per-reset randomization
@@ -70,6 +74,7 @@ class StageConfig:
         need(1 <= self.n_gates <= MAX_GATES, "n_gates", f"in [1, {MAX_GATES}]")
         need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle")
         need(self.spacing > 0, "spacing", "> 0")
+        need(0 <= self.max_turn_deg <= 180, "max_turn_deg", "in [0, 180] degrees")
         need(self.height >= 0.5, "height", ">= 0.5 m")
         need(self.gate_size > 0.3, "gate_size", "> 0.3 m")
         for f in ("pos_noise_xy", "pos_noise_z", "yaw_noise_deg", "size_noise", "heading_noise_deg",
@@ -95,7 +100,7 @@ DEFAULT_STAGES: tuple[StageConfig, ...] = (
         w_vel_align_entry=0.3, w_vel_align_target=0.4,
     ),
     StageConfig(
-        n_gates=5, layout="slalom", spacing=5.0, lateral=1.5, height=2.0, gate_size=1.0,
+        n_gates=5, layout="slalom", spacing=5.0, lateral_m=1.5, height=2.0, gate_size=1.0,
         pos_noise_xy=0.5, pos_noise_z=0.2, yaw_noise_deg=15.0, size_noise=0.1,
         heading_noise_deg=15.0, wind_max_mps=2.0,
         w_forward_speed=0.50, target_speed=7.5, w_lateral_drift=0.30, min_forward_speed=0.8,
@@ -103,7 +108,7 @@ DEFAULT_STAGES: tuple[StageConfig, ...] = (
         w_vel_align_entry=0.4, w_vel_align_target=0.7,
     ),
     StageConfig(
-        n_gates=10, layout="random", spacing=5.0, lateral=40.0, height=2.5, gate_size=1.2,
+        n_gates=10, layout="random", spacing=5.0, max_turn_deg=40.0, height=2.5, gate_size=1.2,
         pos_noise_xy=0.5, pos_noise_z=0.3, yaw_noise_deg=15.0, size_noise=0.1,
         heading_noise_deg=20.0, wind_max_mps=3.0, dynamics_noise=0.1,
         promotion_threshold=0.70,
@@ -114,36 +119,33 @@ DEFAULT_STAGES: tuple[StageConfig, ...] = (
 )
 
 
+# StageConfig fields the table holds in radians, as `<name>_rad`: converted on the host in float64.
+# (max_turn_deg stays in degrees: the course converts it inside jit, in float32, as it always has;
+# a float64 conversion here would move random courses by a float32 ulp.)
+TABLE_RADIANS = ("yaw_noise_deg", "heading_noise_deg")
+
+
+def table_field(name: str) -> str:
+    """The StageTable column of a StageConfig field."""
+    return name[: -len("_deg")] + "_rad" if name in TABLE_RADIANS else name
+
+
+def _column(stages: tuple[StageConfig, ...], field: dataclasses.Field) -> jax.Array:
+    values: list[Any] = [getattr(s, field.name) for s in stages]
+    if field.name == "layout":
+        values = [Layout[v.upper()].value for v in values]
+    elif field.name in TABLE_RADIANS:
+        values = [v * math.pi / 180 for v in values]
+    integral = field.type in ("int", "str", int, str)  # counts, and the layout's number
+    return jnp.asarray(values, jnp.int32 if integral else jnp.float32)
+
+
 @struct.dataclass
 class StageTable:
-    """Every stage's numbers stacked along a leading stage axis: arrays of shape (n_stages,)."""
+    """Every stage's numbers stacked along a leading stage axis: arrays of shape (n_stages,), one
+    per StageConfig field (`table_field` names it)."""
 
-    n_gates: jax.Array
-    layout: jax.Array
-    spacing: jax.Array
-    lateral: jax.Array
-    height: jax.Array
-    gate_size: jax.Array
-    pos_noise_xy: jax.Array
-    pos_noise_z: jax.Array
-    yaw_noise_rad: jax.Array
-    size_noise: jax.Array
-    heading_noise_rad: jax.Array
-    start_noise_m: jax.Array
-    wind_max_mps: jax.Array
-    dynamics_noise: jax.Array
-    promotion_threshold: jax.Array
-    promotion_window: jax.Array
-    action_smoothing_alpha: jax.Array
-    w_forward_speed: jax.Array
-    target_speed: jax.Array
-    w_lateral_drift: jax.Array
-    min_forward_speed: jax.Array
-    gate_time_budget_entry: jax.Array
-    gate_time_budget_target: jax.Array
-    w_vel_align_entry: jax.Array
-    w_vel_align_target: jax.Array
-    speed_entry_fraction: jax.Array
+    __annotations__ = {table_field(f.name): "jax.Array" for f in dataclasses.fields(StageConfig)}
 
     @property
     def n_stages(self) -> int:
@@ -160,38 +162,7 @@ def stack_stages(stages: tuple[StageConfig, ...]) -> StageTable:
         raise ValueError("stages: need at least one stage")
     for i, s in enumerate(stages):
         s.validate(f"stages[{i}]")
-
-    def col(f, dtype=jnp.float32):
-        return jnp.asarray([f(s) for s in stages], dtype)
-
-    return StageTable(
-        n_gates=col(lambda s: s.n_gates, jnp.int32),
-        layout=col(lambda s: Layout[s.layout.upper()].value, jnp.int32),
-        spacing=col(lambda s: s.spacing),
-        lateral=col(lambda s: s.lateral),
-        height=col(lambda s: s.height),
-        gate_size=col(lambda s: s.gate_size),
-        pos_noise_xy=col(lambda s: s.pos_noise_xy),
-        pos_noise_z=col(lambda s: s.pos_noise_z),
-        yaw_noise_rad=col(lambda s: s.yaw_noise_deg * jnp.pi / 180),
-        size_noise=col(lambda s: s.size_noise),
-        heading_noise_rad=col(lambda s: s.heading_noise_deg * jnp.pi / 180),
-        start_noise_m=col(lambda s: s.start_noise_m),
-        wind_max_mps=col(lambda s: s.wind_max_mps),
-        dynamics_noise=col(lambda s: s.dynamics_noise),
-        promotion_threshold=col(lambda s: s.promotion_threshold),
-        promotion_window=col(lambda s: s.promotion_window, jnp.int32),
-        action_smoothing_alpha=col(lambda s: s.action_smoothing_alpha),
-        w_forward_speed=col(lambda s: s.w_forward_speed),
-        target_speed=col(lambda s: s.target_speed),
-        w_lateral_drift=col(lambda s: s.w_lateral_drift),
-        min_forward_speed=col(lambda s: s.min_forward_speed),
-        gate_time_budget_entry=col(lambda s: s.gate_time_budget_entry),
-        gate_time_budget_target=col(lambda s: s.gate_time_budget_target),
-        w_vel_align_entry=col(lambda s: s.w_vel_align_entry),
-        w_vel_align_target=col(lambda s: s.w_vel_align_target),
-        speed_entry_fraction=col(lambda s: s.speed_entry_fraction),
-    )
+    return StageTable(**{table_field(f.name): _column(stages, f) for f in dataclasses.fields(StageConfig)})
 
 
 # Named stage sets a config can pick (`TrainConfig.stages`).
@@ -199,3 +170,15 @@ STAGE_SETS: dict[str, tuple[StageConfig, ...]] = {
     "default": DEFAULT_STAGES,
     "stage0": DEFAULT_STAGES[:1],  # only the first stage: quick learning checks
 }
+
+
+def stages_for(config: Any) -> tuple[StageConfig, ...]:
+    """The stage set a TrainConfig names, after checking the fields that depend on it (ConfigError
+    naming the field): the set's name, and a demotion threshold below every promotion threshold."""
+    need = field_checker(config)
+    need(config.stages in STAGE_SETS, "stages", f"one of {sorted(STAGE_SETS)}")
+    stages = STAGE_SETS[config.stages]
+    lowest = min(s.promotion_threshold for s in stages)
+    need(0 <= config.demotion_threshold < lowest, "demotion_threshold",
+         f"in [0, {lowest}) (below every stage's promotion threshold; 0 disables)")
+    return stages

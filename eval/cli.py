@@ -5,8 +5,8 @@
     python -m icarus_jax.eval --pilot scripted --plot out/alpha.png --video out/alpha.mp4
 
 Prints the KPI table and grade. Bad input gets one line on stderr and exit status 2. Checkpoints
-load through `icarus_jax.checkpoint.load_policy(path) -> (policy_fn, params, meta)`, imported only
-when a checkpoint is scored. JAX and MuJoCo are imported after MuJoCo's headless OpenGL backend
+load through `icarus_jax.train.policy.load_policy(path) -> (policy_fn, params, meta)`, imported
+only when a checkpoint is scored. JAX and MuJoCo are imported after MuJoCo's headless OpenGL backend
 has been chosen, so `--video` works without a display.
 """
 
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.resources
 import importlib.util
 import os
 import sys
@@ -88,30 +87,20 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def _pretrained_path() -> str:
-    """Where the shipped policy lives: the checkpoint module's say, else icarus_jax/pretrained."""
-    checkpoint = _checkpoint_module()
-    finder = getattr(checkpoint, "pretrained_path", None)
-    path = os.fspath(finder()) if callable(finder) else str(importlib.resources.files("icarus_jax") / "pretrained")
+    """Where the shipped policy lives (icarus_jax/pretrained)."""
+    from icarus_jax.train.policy import pretrained_path
+    path = os.fspath(pretrained_path())
     if not os.path.exists(path):
         raise CliError(f"no pretrained policy in this install (looked for {path})")
     return path
 
 
-def _checkpoint_module():
-    try:
-        return importlib.import_module("icarus_jax.checkpoint")
-    except ImportError as err:
-        raise CliError(f"cannot load checkpoints: icarus_jax.checkpoint is not importable ({err})") from err
-
-
 def _load_policy(path: str) -> tuple[Any, Any, Mapping[str, Any]]:
-    loader = getattr(_checkpoint_module(), "load_policy", None)
-    if loader is None:
-        raise CliError("cannot load checkpoints: icarus_jax.checkpoint has no load_policy")
-    checkpoint_error = getattr(_checkpoint_module(), "CheckpointError", ())
+    from icarus_jax.checkpoint import CheckpointError
+    from icarus_jax.train.policy import load_policy
     try:
-        policy_fn, params, meta = loader(path)
-    except checkpoint_error as err:  # its one line names the file and what is wrong with it
+        policy_fn, params, meta = load_policy(path)
+    except CheckpointError as err:  # its one line names the file and what is wrong with it
         raise CliError(str(err)) from None
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise CliError(f"{path}: cannot load a policy ({type(err).__name__}: {err})") from None

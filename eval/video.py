@@ -66,10 +66,6 @@ def available_gl_backend() -> str | None:
     return None
 
 
-def _yaw_quats(yaw: np.ndarray) -> np.ndarray:
-    return np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], -1)
-
-
 def chase_azimuths(positions: np.ndarray, smoothing: float = 0.85) -> np.ndarray:
     """Camera azimuth (deg) per step: behind the drone's direction of travel, low-pass filtered."""
     vel = np.diff(positions[:, :2], axis=0, prepend=positions[:1, :2])
@@ -94,12 +90,12 @@ def render_frames(positions: np.ndarray, quats: np.ndarray, gate_pos: np.ndarray
     """
     import mujoco
 
-    from icarus_jax.envs.drone import mj_model
+    from icarus_jax.envs.drone import mj_model, yaw_to_quat
 
     model = mj_model(render=True)  # the physics model has no geoms or gates to draw
     data = mujoco.MjData(model)
     data.mocap_pos[:] = gate_pos
-    data.mocap_quat[:] = _yaw_quats(np.asarray(gate_yaw, np.float64))
+    data.mocap_quat[:] = yaw_to_quat(np.asarray(gate_yaw, np.float64), xp=np)
     width, height = size
     renderer = mujoco.Renderer(model, height=height, width=width)
     # Shadows and reflections cost 5x per frame on a software renderer and show little here.

@@ -93,7 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
-    from icarus_jax.checkpoint import pretrained_path
+    from icarus_jax.train.policy import pretrained_path
     from icarus_jax.runfiles import atomic_write
     from icarus_jax.export import c_code, interface, weights
 

@@ -63,11 +63,12 @@ def reference_constants(action_mode: str = "ctbr") -> dict[str, Any]:
     """The numbers the NumPy reference (icarus_obs.py) is written with."""
     from icarus_jax.envs import observation as ob
     from icarus_jax.envs.drone import MAX_GATES, DroneParams
+    from icarus_jax.envs.env import ACTION_SIZE
 
     p = DroneParams()
     stage, budget = _eval_stage()
     return {
-        "OBS_SIZE": ob.OBS_SIZE, "ACTION_SIZE": 4, "MAX_GATES": MAX_GATES,
+        "OBS_SIZE": ob.OBS_SIZE, "ACTION_SIZE": ACTION_SIZE, "MAX_GATES": MAX_GATES,
         "POS_SCALE_M": ob.POS_SCALE_M, "VEL_SCALE_MPS": ob.VEL_SCALE_MPS,
         "RATE_SCALE_RADPS": ob.RATE_SCALE_RADPS, "LOCAL_POS_SCALE_M": ob.LOCAL_POS_SCALE_M,
         "ALT_SCALE_M": ob.ALT_SCALE_M, "GATE_TIMER_SCALE_STEPS": ob.GATE_TIMER_SCALE_STEPS,

@@ -13,8 +13,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-OBS_SIZE = 73
-ACTION_SIZE = 4
+from icarus_jax.envs.env import ACTION_SIZE
+from icarus_jax.envs.observation import OBS_SIZE
 
 Layer = tuple[np.ndarray, np.ndarray]  # kernel (in, out) float32, bias (out,) float32
 
@@ -23,7 +23,7 @@ def load(path: str | os.PathLike) -> tuple[Callable, Any, dict]:
     """(policy_fn, params, meta) of a run, `best/`/`policy/` folder or the shipped policy.
 
     The one place the exporter loads a policy (raises `CheckpointError`, a ValueError)."""
-    from icarus_jax.checkpoint import load_policy
+    from icarus_jax.train.policy import load_policy
     return load_policy(path)
 
 

@@ -1,15 +1,14 @@
-"""Checkpoint I/O: the complete TrainState through orbax, and small policy files for shipping.
+"""Checkpoint I/O: the complete TrainState through orbax.
 
 A run directory holds `config.json` (the resolved config), `checkpoints/<iteration>/` (orbax,
 atomic: written under a temporary name and renamed when complete, then sealed by a checksum file
-written last; restore verifies it and falls back to the newest intact checkpoint), `best/` and
-`policy/` (parameters as msgpack plus a JSON with the config that made them and the parameters'
-checksum). `load_policy` takes any of these and returns something `evaluate` can fly.
+written last; restore verifies it and falls back to the newest intact checkpoint), and the policy
+folders `best/` and `policy/` (written and read by `icarus_jax.train.policy`, which knows the
+networks; this module knows no network, env or trainer).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -19,13 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from icarus_jax.config import TrainConfig
-from icarus_jax.runfiles import (
-    DiskError, RunFileError, atomic_write, disk_error, file_digest, read_json, verify_checksums, write_checksums)
+from icarus_jax.runfiles import DiskError, disk_error, verify_checksums, write_checksums
 
 CHECKPOINT_FORMAT = 1
-POLICY_PARAMS = "policy.msgpack"
-POLICY_META = "policy.json"
 
 
 class CheckpointError(ValueError):
@@ -87,7 +82,7 @@ _DELETING = ".deleting-"
 CORRUPT_DIR = "corrupt_checkpoints"
 
 
-def _first_line(err: BaseException) -> str:
+def first_line(err: BaseException) -> str:
     text = str(err).strip().splitlines()
     return f"{type(err).__name__}: {text[0][:200]}" if text else type(err).__name__
 
@@ -225,7 +220,7 @@ class TrainCheckpointer:
                 except CheckpointIncompatible:
                     raise
                 except Exception as err:  # intact files orbax still cannot read
-                    reason = self._intact[step] = f"unreadable ({_first_line(err)})"
+                    reason = self._intact[step] = f"unreadable ({first_line(err)})"
                 else:
                     break
             broken.append((step, reason))
@@ -270,76 +265,3 @@ class TrainCheckpointer:
     def close(self) -> None:
         if self._orbax is not None:
             self._orbax.close()
-
-
-def save_policy(directory: str | os.PathLike, params, config: TrainConfig, meta: dict | None = None) -> Path:
-    """Write a small, self-contained policy: parameters (msgpack), then the JSON with the config
-    that made them and the parameters' checksum (written last: it vouches for the parameters)."""
-    from flax import serialization
-    directory = Path(directory)
-    blob = serialization.to_bytes(jax.device_get(params))
-    atomic_write(directory / POLICY_PARAMS, blob)
-    doc = {"format": CHECKPOINT_FORMAT, "config": config.to_json(),
-           "params_sha256": file_digest(directory / POLICY_PARAMS)[1], **(meta or {})}
-    atomic_write(directory / POLICY_META, json.dumps(doc, indent=2, default=float).encode())
-    return directory
-
-
-def _policy_dir(path: Path) -> Path:
-    """Resolve a run directory, a `best/` or `policy/` directory, or a policy file to its folder."""
-    if path.is_file():
-        path = path.parent
-    for candidate in (path, path / "best", path / "policy"):
-        if (candidate / POLICY_META).is_file():
-            return candidate
-    if (path / "checkpoints").is_dir() or (path / "config.json").is_file():
-        raise CheckpointError(f"{path}: run has no exported policy yet (best/ or policy/); "
-                              "it is written at the first evaluation or when training ends")
-    raise CheckpointError(f"{path}: not a run directory, policy directory or policy file")
-
-
-def load_policy(path: str | os.PathLike) -> tuple[Callable, Any, dict]:
-    """(policy_fn, params, meta) from a run, `best/`/`policy/` directory or the shipped policy.
-
-    `policy_fn(params, obs) -> action` is deterministic (the squashed mean).
-    """
-    from flax import serialization
-    from icarus_jax.envs.observation import OBS_SIZE
-    from icarus_jax.train.networks import make_networks, make_policy_fn
-
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such file or directory")
-    directory = _policy_dir(path)
-    meta_path, params_path = directory / POLICY_META, directory / POLICY_PARAMS
-    try:
-        meta = read_json(meta_path)
-        config = TrainConfig.from_json(meta["config"]).validate()
-    except RunFileError as err:
-        raise CheckpointError(str(err)) from None
-    except (KeyError, TypeError, ValueError) as err:  # ConfigError is a ValueError
-        raise CheckpointError(f"{meta_path}: not an icarus_jax policy ({type(err).__name__}: {err})") from None
-    if not params_path.is_file():
-        raise CheckpointError(f"{params_path}: missing")
-    expected = meta.get("params_sha256")  # absent in policies written before checksums
-    if expected is not None and file_digest(params_path)[1] != expected:
-        raise CheckpointError(f"{params_path}: does not match the checksum in {POLICY_META} "
-                              "(truncated, corrupted, or its save was interrupted)")
-    nets, template = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
-    try:
-        params = serialization.from_bytes(template, params_path.read_bytes())
-    except Exception as err:  # msgpack raises several types for truncated data
-        raise CheckpointError(f"{params_path}: truncated or foreign parameters ({_first_line(err)})") from None
-    for a, b in zip(jax.tree_util.tree_leaves(template), jax.tree_util.tree_leaves(params)):
-        if np.shape(a) != np.shape(b):
-            raise CheckpointError(f"{params_path}: parameter shapes do not match the config in {POLICY_META}")
-    meta["directory"] = str(directory)
-    return make_policy_fn(nets), params, meta
-
-
-PRETRAINED_DIR = Path(__file__).parent / "pretrained"
-
-
-def pretrained_path() -> Path:
-    """Where the shipped policy lives inside the package."""
-    return PRETRAINED_DIR

@@ -13,17 +13,7 @@ import math
 from typing import Any
 
 
-class ConfigError(ValueError):
-    """A config value is out of range; the message names the field and what is allowed."""
-
-
-def field_checker(obj: Any, prefix: str = ""):
-    """`need(ok, field, allowed)`: raise ConfigError "<prefix><field>=<value>: must be <allowed>"
-    unless ok. The one way configs and stages report a bad value."""
-    def need(ok: bool, field: str, allowed: str) -> None:
-        if not ok:
-            raise ConfigError(f"{prefix}{field}={getattr(obj, field)!r}: must be {allowed}")
-    return need
+from icarus_jax.errors import ConfigError, field_checker
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,20 +74,19 @@ class TrainConfig:
         return max(1, -(-self.total_steps // self.steps_per_iteration))
 
     def validate(self) -> "TrainConfig":
-        """Raise ConfigError naming the first bad field and its allowed range."""
+        """Raise ConfigError naming the first bad field and its allowed range (the fields that
+        depend on the stage set: `envs.stages.stages_for`)."""
         need = field_checker(self)
 
         need(self.total_steps > 0, "total_steps", "> 0")
         need(self.num_envs >= 1, "num_envs", ">= 1")
         need(self.action_mode in ("ctbr", "motors"), "action_mode", "'ctbr' or 'motors'")
-        from icarus_jax.envs.stages import STAGE_SETS
-        need(self.stages in STAGE_SETS, "stages", f"one of {sorted(STAGE_SETS)}")
         need(self.max_episode_steps >= 1, "max_episode_steps", ">= 1")
         need(self.promotion_check in ("iteration", "step"), "promotion_check", "'iteration' or 'step'")
         need(0 <= self.promotion_window_per_env <= 64, "promotion_window_per_env", "in [0, 64]")
-        lowest = min(s.promotion_threshold for s in STAGE_SETS[self.stages])
-        need(0 <= self.demotion_threshold < lowest, "demotion_threshold",
-             f"in [0, {lowest}) (below every stage's promotion threshold; 0 disables)")
+        # The stage set's name and the demotion threshold against its promotion thresholds are
+        # checked where the stages are looked up (envs.stages.stages_for): the core knows no stages.
+        need(0 <= self.demotion_threshold < 1, "demotion_threshold", "in [0, 1) (0 disables)")
         need(1 <= self.demotion_patience <= 1000, "demotion_patience", "in [1, 1000] windows")
         need(0 <= self.stage_mix <= 0.9, "stage_mix", "in [0, 0.9]")
         need(self.unroll_length >= 1, "unroll_length", ">= 1")

@@ -469,7 +469,7 @@ def test_straight_layout_positions_within_noise(draw):
 
 def test_slalom_alternates_sides(draw):
     lateral, nxy = 1.5, 0.5
-    c = draw(_table(n_gates=5, layout="slalom", lateral=lateral, pos_noise_xy=nxy), KEYS)
+    c = draw(_table(n_gates=5, layout="slalom", lateral_m=lateral, pos_noise_xy=nxy), KEYS)
     y = np.asarray(c.pos[:, :5, 1])
     sides = np.where(np.arange(5) % 2 == 0, 1.0, -1.0)
     assert np.abs(y - lateral * sides).max() <= nxy + 1e-5
@@ -477,7 +477,7 @@ def test_slalom_alternates_sides(draw):
 
 def test_random_layout_keeps_spacing_between_gates(draw):
     spacing, nxy, nz = 5.0, 0.5, 0.3
-    c = draw(_table(n_gates=10, layout="random", spacing=spacing, lateral=40.0, height=2.5,
+    c = draw(_table(n_gates=10, layout="random", spacing=spacing, max_turn_deg=40.0, height=2.5,
                     pos_noise_xy=nxy, pos_noise_z=nz), KEYS)
     gaps = np.linalg.norm(np.diff(np.asarray(c.pos), axis=1), axis=-1)
     worst = 2 * math.sqrt(2 * nxy**2 + nz**2)  # both gates' noise pulling apart

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from icarus_jax.checkpoint import pretrained_path
+from icarus_jax.train.policy import pretrained_path
 from icarus_jax.envs.drone import DroneParams
 from icarus_jax.envs.observation import OBS_LAYOUT
 from icarus_jax.envs.stages import DEFAULT_STAGES

@@ -20,7 +20,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-from icarus_jax.checkpoint import pretrained_path  # noqa: E402
+from icarus_jax.train.policy import pretrained_path  # noqa: E402
 from icarus_jax.eval.grade import GRADE_STRINGS  # noqa: E402
 
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "icarus_jax_colab.ipynb"

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer, load_policy
+from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer
+from icarus_jax.train.policy import load_policy
 from icarus_jax.config import PRESETS
 from icarus_jax.train.loop import TrainingDiverged, env_for, train
 from icarus_jax.train.step import init_train_state

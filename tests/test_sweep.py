@@ -13,7 +13,8 @@ import jax
 import numpy as np
 import pytest
 
-from icarus_jax.checkpoint import TrainCheckpointer, load_policy
+from icarus_jax.checkpoint import TrainCheckpointer
+from icarus_jax.train.policy import load_policy
 from icarus_jax.config import PRESETS
 from icarus_jax.train.loop import env_for, train
 from icarus_jax.train.step import init_train_state

@@ -9,7 +9,8 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from icarus_jax.config import PRESETS, ConfigError, TrainConfig, resolve_for_backend
+from icarus_jax.config import PRESETS, TrainConfig, resolve_for_backend
+from icarus_jax.errors import ConfigError
 from icarus_jax.runtime import configure
 
 EXIT_BAD_INPUT = 2
@@ -81,7 +82,8 @@ def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
     overrides = field_flags(args)
     config = dataclasses.replace(PRESETS[preset], **overrides)
     config = resolve_for_backend(config, preset, backend, set(overrides))
-    return config.validate()
+    from icarus_jax.train.loop import validated  # after runtime.configure(): it imports the env
+    return validated(config)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -25,8 +25,8 @@ from icarus_jax.eval.harness import MAX_STEPS, default_seed_base, make_eval_env
 from icarus_jax.eval.kpis import summarize
 from icarus_jax.eval.rollout import rollout_fn
 from icarus_jax.eval.selection import SELECTION_RULE, pooled_kpis, validation_sets
-from icarus_jax.envs.observation import OBS_SIZE
-from icarus_jax.train.networks import make_networks, make_policy_fn
+from icarus_jax.train.networks import DeterministicPolicy
+from icarus_jax.train.policy import networks_for
 
 
 def _abstract(tree):
@@ -38,7 +38,7 @@ class PeriodicEvaluator:
 
     def __init__(self, config: TrainConfig, n_seeds: int | None = None, course: str = "track_alpha",
                  max_steps: int = MAX_STEPS):
-        nets, _ = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
+        policy = DeterministicPolicy(networks_for(config)[0])
         self.course, self.max_steps, self.action_mode = course, max_steps, config.action_mode
         self.n_seeds = n_seeds
         self.seed_base = default_seed_base(course)
@@ -48,7 +48,7 @@ class PeriodicEvaluator:
         self.envs, self._rollouts = {}, {}
         for name in dict.fromkeys(c for c, _ in self.sets):
             self.envs[name] = make_eval_env(name, max_steps, config.action_mode)
-            rollout = rollout_fn(self.envs[name], make_policy_fn(nets), max_steps, False)
+            rollout = rollout_fn(self.envs[name], policy, max_steps, False)
             self._rollouts[name] = rollout if n_seeds is None else jax.vmap(rollout, in_axes=(0, None))
         self.env = self.envs[course]
         self.seeds = self.seed_base + jnp.arange(config.eval_episodes, dtype=jnp.uint32)

@@ -15,11 +15,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from icarus_jax.checkpoint import TrainCheckpointer, save_policy
+from icarus_jax.checkpoint import TrainCheckpointer
 from icarus_jax.config import TrainConfig, config_hash
 from icarus_jax.eval.selection import selection_key
 from icarus_jax.progress import MetricsLog, ProgressBar, TensorBoardLog
 from icarus_jax.runfiles import read_json, write_json
+from icarus_jax.train.policy import save_policy
 
 
 class ChunkMetrics(dict):

@@ -16,14 +16,16 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer, save_policy
-from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, ConfigError, TrainConfig, config_hash
+from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer
+from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
-from icarus_jax.envs.stages import STAGE_SETS
+from icarus_jax.envs.stages import stages_for
+from icarus_jax.errors import ConfigError
 from icarus_jax.progress import ProgressBar, rewind_metrics
 from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
 from icarus_jax.runlock import RunLock
 from icarus_jax.train.evaluator import PeriodicEvaluator
+from icarus_jax.train.policy import save_policy
 from icarus_jax.train.hooks import Callback, chunk_metrics, close_all, eval_document, standard_callbacks
 from icarus_jax.train.step import (
     TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
@@ -45,8 +47,15 @@ class RunError(ValueError):
     """The run directory cannot be used as asked (exists already, has no run to resume)."""
 
 
+def validated(config: TrainConfig) -> TrainConfig:
+    """The config checked whole (ConfigError naming the first bad field): its own fields, then
+    those that depend on its stage set."""
+    stages_for(config.validate())
+    return config
+
+
 def env_for(config: TrainConfig) -> RacingEnv:
-    return make_env(stages=STAGE_SETS[config.stages], action_mode=config.action_mode,
+    return make_env(stages=stages_for(config), action_mode=config.action_mode,
                     max_episode_steps=config.max_episode_steps)
 
 
@@ -95,7 +104,7 @@ def resume_changes(config: TrainConfig, overrides: dict[str, Any]) -> dict[str, 
             raise ConfigError(f"--{name.replace('_', '-')} {value!r}: cannot change on --resume (the run has "
                               f"{old!r}): {why}; start a new run with --out")
         changes[name] = [old, value]
-    dataclasses.replace(config, **{k: new for k, (_, new) in changes.items()}).validate()
+    validated(dataclasses.replace(config, **{k: new for k, (_, new) in changes.items()}))
     return changes
 
 
@@ -104,7 +113,7 @@ def read_run_config(config_path: Path) -> tuple[TrainConfig, list]:
     doc = read_json(config_path)
     history = doc.pop(OVERRIDE_HISTORY, [])
     try:
-        return TrainConfig.from_json(doc).validate(), history if isinstance(history, list) else []
+        return validated(TrainConfig.from_json(doc)), history if isinstance(history, list) else []
     except (ConfigError, TypeError) as err:
         raise RunFileError(f"{config_path}: not a valid run config ({err})") from None
 
@@ -140,7 +149,7 @@ def open_run(config: TrainConfig, run_dir: Path, resume: bool, overrides: dict[s
         return config, history, resume_changes(config, overrides)
     if config_path.exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
-    config.validate()
+    validated(config)
     write_run_config(config_path, config, [])
     _, note = rewind_metrics(run_dir, 0)  # a killed earlier start's lines, if any
     if note:

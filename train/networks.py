@@ -6,7 +6,8 @@ The policy's log-std is a state-independent parameter. Actions are `tanh(u)` wit
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+import dataclasses
+from typing import Sequence
 
 import flax.linen as nn
 import jax
@@ -99,8 +100,14 @@ def sample_action(nets: Networks, params: Params, obs: jax.Array, key: jax.Array
     return jnp.tanh(u), u, squashed_log_prob(u, mean, log_std)
 
 
-def make_policy_fn(nets: Networks) -> Callable[[Params, jax.Array], jax.Array]:
-    """Deterministic policy for evaluation: the mean action, squashed."""
-    def policy_fn(params: Params, obs: jax.Array) -> jax.Array:
-        return jnp.tanh(nets.mean(params, obs))
-    return policy_fn
+@dataclasses.dataclass(frozen=True)
+class DeterministicPolicy:
+    """The policy for evaluation, `policy(params, obs) -> action`: the mean action, squashed.
+
+    A value, not a closure: policies of equal networks are equal and hash alike, so the harness's
+    compiled evaluators (cached by policy) serve every checkpoint of one network shape."""
+
+    nets: Networks
+
+    def __call__(self, params: Params, obs: jax.Array) -> jax.Array:
+        return jnp.tanh(self.nets.mean(params, obs))

@@ -21,7 +21,8 @@ from brax.envs.base import State
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from icarus_jax.config import ConfigError, TrainConfig
+from icarus_jax.config import TrainConfig
+from icarus_jax.errors import ConfigError
 from icarus_jax.envs.curriculum import (
     CurriculumState, init_curriculum, success_rate, update_curriculum, widen_windows, window_size)
 from icarus_jax.envs.env import RacingEnv
@@ -30,7 +31,8 @@ from icarus_jax.envs.outcome import EpisodeOutcome
 from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size, pool_reuse
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
-from icarus_jax.train.networks import Networks, Params, bounded_log_std, make_networks, sample_action
+from icarus_jax.train.networks import Networks, Params, bounded_log_std, sample_action
+from icarus_jax.train.policy import networks_for
 
 
 DATA_AXIS = "data"
@@ -74,8 +76,7 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 
 def build(config: TrainConfig, env: RacingEnv) -> tuple[Networks, optax.GradientTransformation]:
-    nets, _ = make_networks(env.observation_size, env.action_size, config.hidden,
-                            jax.random.PRNGKey(0), config.init_log_std)
+    nets, _ = networks_for(config)
     return nets, make_optimizer(config)
 
 
@@ -83,8 +84,7 @@ def init_train_state(config: TrainConfig, env: RacingEnv) -> TrainState:
     """Fresh parameters, optimizer, env batch at stage 0 and curriculum, all from `config.seed`."""
     key = jax.random.PRNGKey(config.seed)
     key, k_net, k_env = jax.random.split(key, 3)
-    _, params = make_networks(env.observation_size, env.action_size, config.hidden, k_net,
-                              config.init_log_std)
+    _, params = networks_for(config, k_net)
     optimizer = make_optimizer(config)
     env_state = jax.jit(batch_env(config, env).reset)(jax.random.split(k_env, config.num_envs))
     ts = TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,

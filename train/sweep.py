@@ -18,14 +18,15 @@ import jax
 import numpy as np
 
 from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer
-from icarus_jax.config import ConfigError, TrainConfig, config_hash
+from icarus_jax.config import TrainConfig, config_hash
+from icarus_jax.errors import ConfigError
 from icarus_jax.eval.grade import GRADE_LETTERS
 from icarus_jax.progress import SweepProgressBar
 from icarus_jax.runfiles import read_json, write_json
 from icarus_jax.train.hooks import Callback, close_all, standard_callbacks
 from icarus_jax.train.loop import (
     RunError, default_evaluator, env_for, finish_run, guarded, open_run, resume_state, run_chunks,
-    total_chunks)
+    total_chunks, validated)
 from icarus_jax.train.step import init_sweep_state, make_train_chunk, stack_states, unalias
 
 SWEEP_FILE = "sweep.json"
@@ -61,7 +62,7 @@ def _open_sweep(config: TrainConfig, run_dir: Path, n_seeds: int | None, resume:
         raise ConfigError(f"seeds={n_seeds!r}: must be in [1, 1024]")
     if (run_dir / SWEEP_FILE).exists() or (run_dir / "config.json").exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
-    config.validate()
+    validated(config)
     if config.devices != "1":
         raise ConfigError(f"devices={config.devices!r}: a seed sweep runs on one device")
     seeds = [config.seed + k for k in range(n_seeds)]

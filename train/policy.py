@@ -1,0 +1,109 @@
+"""A config's networks, and the small policy files a run ships: the one place both are built.
+
+`networks_for(config)` makes the policy and value networks of a TrainConfig (the env's observation
+and action sizes, the config's widths); training, the periodic evaluator, `load_policy`, the eval
+and export CLIs, the benches and the notebook all get their networks here. A policy folder
+(`best/`, `policy/`, the shipped one) holds the parameters as msgpack and a JSON with the config
+that made them and the parameters' checksum (written last: it vouches for the parameters).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+import jax
+import numpy as np
+
+import icarus_jax
+from icarus_jax.checkpoint import CHECKPOINT_FORMAT, CheckpointError, first_line
+from icarus_jax.config import TrainConfig
+from icarus_jax.envs.env import ACTION_SIZE
+from icarus_jax.envs.observation import OBS_SIZE
+from icarus_jax.runfiles import RunFileError, atomic_write, file_digest, read_json
+from icarus_jax.train.networks import DeterministicPolicy, Networks, Params, make_networks
+
+POLICY_PARAMS = "policy.msgpack"
+POLICY_META = "policy.json"
+PRETRAINED_DIR = Path(icarus_jax.__file__).parent / "pretrained"
+
+
+def networks_for(config: TrainConfig, key: jax.Array | None = None) -> tuple[Networks, Params]:
+    """The config's networks and parameters initialized from `key` (PRNGKey(0) when only the
+    networks or the parameters' shapes are wanted)."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    return make_networks(OBS_SIZE, ACTION_SIZE, config.hidden, key, config.init_log_std)
+
+
+def save_policy(directory: str | os.PathLike, params: Params, config: TrainConfig,
+                meta: dict | None = None) -> Path:
+    """Write a small, self-contained policy: parameters (msgpack), then the JSON with the config
+    that made them and the parameters' checksum (written last: it vouches for the parameters)."""
+    from flax import serialization
+    directory = Path(directory)
+    blob = serialization.to_bytes(jax.device_get(params))
+    atomic_write(directory / POLICY_PARAMS, blob)
+    doc = {"format": CHECKPOINT_FORMAT, "config": config.to_json(),
+           "params_sha256": file_digest(directory / POLICY_PARAMS)[1], **(meta or {})}
+    atomic_write(directory / POLICY_META, json.dumps(doc, indent=2, default=float).encode())
+    return directory
+
+
+def _policy_dir(path: Path) -> Path:
+    """Resolve a run directory, a `best/` or `policy/` directory, or a policy file to its folder."""
+    if path.is_file():
+        path = path.parent
+    for candidate in (path, path / "best", path / "policy"):
+        if (candidate / POLICY_META).is_file():
+            return candidate
+    if (path / "checkpoints").is_dir() or (path / "config.json").is_file():
+        raise CheckpointError(f"{path}: run has no exported policy yet (best/ or policy/); "
+                              "it is written at the first evaluation or when training ends")
+    raise CheckpointError(f"{path}: not a run directory, policy directory or policy file")
+
+
+def _read_meta(meta_path: Path) -> tuple[dict, TrainConfig]:
+    try:
+        meta = read_json(meta_path)
+        return meta, TrainConfig.from_json(meta["config"]).validate()
+    except RunFileError as err:
+        raise CheckpointError(str(err)) from None
+    except (KeyError, TypeError, ValueError) as err:  # ConfigError is a ValueError
+        raise CheckpointError(f"{meta_path}: not an icarus_jax policy ({type(err).__name__}: {err})") from None
+
+
+def load_policy(path: str | os.PathLike) -> tuple[DeterministicPolicy, Params, dict]:
+    """(policy_fn, params, meta) from a run, `best/`/`policy/` directory or the shipped policy.
+
+    `policy_fn(params, obs) -> action` is deterministic (the squashed mean); policies of equal
+    networks are equal, so the harness reuses one compiled evaluator for them.
+    """
+    from flax import serialization
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such file or directory")
+    directory = _policy_dir(path)
+    meta_path, params_path = directory / POLICY_META, directory / POLICY_PARAMS
+    meta, config = _read_meta(meta_path)
+    if not params_path.is_file():
+        raise CheckpointError(f"{params_path}: missing")
+    expected = meta.get("params_sha256")  # absent in policies written before checksums
+    if expected is not None and file_digest(params_path)[1] != expected:
+        raise CheckpointError(f"{params_path}: does not match the checksum in {POLICY_META} "
+                              "(truncated, corrupted, or its save was interrupted)")
+    nets, template = networks_for(config)
+    try:
+        params = serialization.from_bytes(template, params_path.read_bytes())
+    except Exception as err:  # msgpack raises several types for truncated data
+        raise CheckpointError(f"{params_path}: truncated or foreign parameters ({first_line(err)})") from None
+    for a, b in zip(jax.tree_util.tree_leaves(template), jax.tree_util.tree_leaves(params)):
+        if np.shape(a) != np.shape(b):
+            raise CheckpointError(f"{params_path}: parameter shapes do not match the config in {POLICY_META}")
+    meta["directory"] = str(directory)
+    return DeterministicPolicy(nets), params, meta
+
+
+def pretrained_path() -> Path:
+    """Where the shipped policy lives inside the package."""
+    return PRETRAINED_DIR
