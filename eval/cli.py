@@ -19,26 +19,18 @@ import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any, NoReturn
+from typing import Any
 
+from icarus_jax.errors import CliError, OneLineParser
 from icarus_jax.runtime import configure
 
 PROG = "python -m icarus_jax.eval"
 COURSES = ("track_alpha", "random", "random_max")  # harness.COURSES, without importing JAX here
 
 
-class CliError(Exception):
-    """Bad input or an unusable environment: reported in one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line instead of usage + message
-        raise CliError(f"{message} (see --help)")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Score a policy on the Track Alpha benchmark "
-                "(100 fixed seeds, one compiled vmapped rollout) and print its KPIs and grade.")
+    p = OneLineParser(prog=PROG, description="Score a policy on the Track Alpha benchmark "
+                      "(100 fixed seeds, one compiled vmapped rollout) and print its KPIs and grade.")
     p.add_argument("target", nargs="?", metavar="RUN_OR_CHECKPOINT",
                    help="a training run directory or a checkpoint to score")
     p.add_argument("--pilot", choices=("scripted",), help="score the scripted reference pilot")

@@ -81,16 +81,8 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max
     last = np.clip(n_gates_ep - 1, 0, MAX_GATES - 1)
     lap_time = np.where(completed, np.round(gate_step[np.arange(n_eps), last] * dt_s, 6), np.nan)
 
-    final_pos = np.asarray(raw["final_pos"], np.float64)
-    out_of_bounds = np.any(final_pos < raw["bounds_lo"], -1) | np.any(final_pos > raw["bounds_hi"], -1)
-    floor = below_floor(final_pos[:, 2], DroneParams().radius_m)  # the eval env's drone
-    crash_cause = np.where(~crashed, "", np.where(floor, "floor", np.where(out_of_bounds, "bounds", "gate")))
-
-    n_course = int(n_gates_ep.max())
-    reach = np.array([np.mean(gates_reached > g) for g in range(n_course)], np.float64)
-    with np.errstate(all="ignore"):
-        mean_speed = np.array([_nanstat(np.nanmean, gate_speed[:, g]) for g in range(n_course)])
-        max_speed = np.array([_nanstat(np.nanmax, gate_speed[:, g]) for g in range(n_course)])
+    crash_cause = _crash_cause(raw, crashed)
+    per_gate = _per_gate(gates_reached, gate_speed, int(n_gates_ep.max()))
 
     completion_rate = float(np.count_nonzero(completed)) / n_eps
     crash_rate = float(np.count_nonzero(crashed)) / n_eps
@@ -124,10 +116,27 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max
         "start_pos": np.asarray(raw["start_pos"]), "start_yaw": np.asarray(raw["start_yaw"]),
     }
     return EvalResult(
-        kpis=kpis, per_gate={"reach_rate": reach, "mean_speed_mps": mean_speed, "max_speed_mps": max_speed},
+        kpis=kpis, per_gate=per_gate,
         episodes=episodes, course=course, n_episodes=n_eps, seed_base=seed_base, max_steps=max_steps,
         dt_s=float(dt_s), harness_hash=harness_hash(course, max_steps, action_mode), timing=dict(timing),
         trajectories=None if "qpos" not in raw else np.asarray(raw["qpos"]), action_mode=action_mode)
+
+
+def _crash_cause(raw: Mapping[str, np.ndarray], crashed: np.ndarray) -> np.ndarray:
+    """"floor", "bounds" or "gate" per crashed episode ("" for the others), from the final position."""
+    final_pos = np.asarray(raw["final_pos"], np.float64)
+    out_of_bounds = np.any(final_pos < raw["bounds_lo"], -1) | np.any(final_pos > raw["bounds_hi"], -1)
+    floor = below_floor(final_pos[:, 2], DroneParams().radius_m)  # the eval env's drone
+    return np.where(~crashed, "", np.where(floor, "floor", np.where(out_of_bounds, "bounds", "gate")))
+
+
+def _per_gate(gates_reached: np.ndarray, gate_speed: np.ndarray, n_course: int) -> dict[str, np.ndarray]:
+    """Per gate of the course: the fraction of episodes that reached it, the mean and max speed."""
+    reach = np.array([np.mean(gates_reached > g) for g in range(n_course)], np.float64)
+    with np.errstate(all="ignore"):
+        mean_speed = np.array([_nanstat(np.nanmean, gate_speed[:, g]) for g in range(n_course)])
+        max_speed = np.array([_nanstat(np.nanmax, gate_speed[:, g]) for g in range(n_course)])
+    return {"reach_rate": reach, "mean_speed_mps": mean_speed, "max_speed_mps": max_speed}
 
 
 def _nanstat(fn, x: np.ndarray) -> float:

@@ -18,24 +18,16 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
+
+from icarus_jax.errors import CliError, OneLineParser
 
 PROG = "python -m icarus_jax.export"
 REFERENCE_FILE = "icarus_obs.py"
 
 
-class CliError(Exception):
-    """Bad input: reported in one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line instead of usage + message
-        raise CliError(f"{message} (see --help)")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Export the deterministic policy (tanh of the mean) to ONNX "
-                "and/or dependency-free C99, with its interface as JSON and a NumPy observation builder.")
+    p = OneLineParser(prog=PROG, description="Export the deterministic policy (tanh of the mean) to ONNX "
+                      "and/or dependency-free C99, with its interface as JSON and a NumPy observation builder.")
     p.add_argument("target", nargs="?", metavar="RUN_OR_CHECKPOINT",
                    help="a training run directory, its best/ or policy/ folder, or a policy file")
     p.add_argument("--pretrained", action="store_true", help="export the policy shipped in the package")

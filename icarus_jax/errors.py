@@ -1,9 +1,11 @@
-"""The error a bad config or stage value raises, and the one way to check a field (a leaf module:
-it imports nothing of icarus_jax, so envs/, train/, eval/ and the core can all use it)."""
+"""The errors of bad input, the one way to check a field, and the CLIs' one-line argument parser
+(a leaf module: it imports nothing of icarus_jax, so envs/, train/, eval/ and the core can all
+use it)."""
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import argparse
+from typing import Any, Callable, NoReturn
 
 
 class ConfigError(ValueError):
@@ -17,3 +19,14 @@ def field_checker(obj: Any, prefix: str = "") -> Callable[[bool, str, str], None
         if not ok:
             raise ConfigError(f"{prefix}{field}={getattr(obj, field)!r}: must be {allowed}")
     return need
+
+
+class CliError(Exception):
+    """Bad command-line input or an unusable environment: reported in one line, exit status 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are a CliError of one line instead of usage + message."""
+
+    def error(self, message: str) -> NoReturn:
+        raise CliError(f"{message} (see --help)")

@@ -407,3 +407,42 @@ def test_stage_mix_draws_earlier_stages_for_a_fraction_of_the_pool(env):
         np.testing.assert_allclose(np.asarray(pool.starts.race.course.pos)[keep],
                                    np.asarray(plain.starts.race.course.pos)[keep], atol=1e-5)
         np.testing.assert_allclose(np.asarray(pool.starts.obs)[keep], np.asarray(plain.starts.obs)[keep], atol=1e-6)
+
+
+# -- the stage table: one column per StageConfig field ------------------------------------------
+
+
+def test_stage_table_stacks_every_field_in_its_table_unit():
+    from icarus_jax.envs.stages import table_field
+    stages = (StageConfig(layout="slalom", lateral_m=1.5, yaw_noise_deg=90.0, heading_noise_deg=180.0),
+              StageConfig(n_gates=10, layout="random", max_turn_deg=40.0, promotion_window=7))
+    table = stack_stages(stages)
+    columns = {f.name for f in dataclasses.fields(table)}
+    assert columns == {table_field(f.name) for f in dataclasses.fields(StageConfig)}
+    # Angles the table holds are radians under a _rad name; degrees stay only for max_turn_deg.
+    assert {"yaw_noise_rad", "heading_noise_rad", "max_turn_deg"} <= columns
+    assert not {"yaw_noise_deg", "heading_noise_deg", "lateral"} & columns
+    np.testing.assert_allclose(table.yaw_noise_rad, [np.pi / 2, np.radians(10.0)], rtol=1e-7)
+    np.testing.assert_allclose(table.heading_noise_rad, [np.pi, 0.0], rtol=1e-7)
+    assert table.layout.tolist() == [1, 2]  # Layout.SLALOM, Layout.RANDOM
+    assert table.lateral_m.tolist() == [1.5, 0.0] and table.max_turn_deg.tolist() == [0.0, 40.0]
+    assert table.n_gates.tolist() == [3, 10] and table.promotion_window.tolist() == [100, 7]
+    ints = {"n_gates", "layout", "promotion_window"}
+    for name in columns:
+        assert getattr(table, name).dtype == (jnp.int32 if name in ints else jnp.float32), name
+    assert table.at(1).max_turn_deg == 40.0 and table.n_stages == 2
+
+
+def test_stages_for_checks_the_fields_that_depend_on_the_stage_set():
+    from icarus_jax.config import TrainConfig
+    from icarus_jax.envs.stages import stages_for
+    from icarus_jax.errors import ConfigError
+    assert stages_for(TrainConfig()) == DEFAULT_STAGES
+    with pytest.raises(ConfigError, match=r"^stages='moon': must be one of \['default', 'stage0'\]$"):
+        stages_for(TrainConfig(stages="moon"))
+    # The last default stage promotes at 0.7: demotion must stay below every stage's threshold.
+    TrainConfig(demotion_threshold=0.75).validate()  # the core alone knows no stages
+    with pytest.raises(ConfigError, match=r"^demotion_threshold=0.75: must be in \[0, 0.7\)"):
+        stages_for(TrainConfig(demotion_threshold=0.75))
+    with pytest.raises(ConfigError, match=r"^stages\[0\]\.max_turn_deg=200\.0: must be in \[0, 180\]"):
+        stack_stages((StageConfig(max_turn_deg=200.0),))

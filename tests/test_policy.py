@@ -1,0 +1,58 @@
+"""train/policy.py: networks from a config, and the policy files save_policy writes and
+load_policy reads back (tiny networks: no env is built, nothing is compiled but one apply)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from icarus_jax.checkpoint import CheckpointError
+from icarus_jax.config import PRESETS, config_hash
+from icarus_jax.envs.env import ACTION_SIZE
+from icarus_jax.envs.observation import OBS_SIZE
+from icarus_jax.train.networks import DeterministicPolicy
+from icarus_jax.train.policy import POLICY_META, load_policy, networks_for, save_policy
+
+TINY = dataclasses.replace(PRESETS["smoke"], hidden=(8, 5), init_log_std=-1.0)
+
+
+def test_networks_for_sizes_the_networks_from_the_env_and_the_config():
+    nets, params = networks_for(TINY, jax.random.PRNGKey(3))
+    kernels = [params.policy["params"][f"Dense_{i}"]["kernel"].shape for i in range(3)]
+    assert kernels == [(OBS_SIZE, 8), (8, 5), (5, ACTION_SIZE)] == [(73, 8), (8, 5), (5, 4)]
+    np.testing.assert_array_equal(params.log_std, np.full(ACTION_SIZE, -1.0, np.float32))
+    assert nets.value_fn(params, jnp.zeros(OBS_SIZE)).shape == ()
+    # The default key is PRNGKey(0), and one key always gives the same parameters.
+    _, again = networks_for(TINY)
+    _, zero = networks_for(TINY, jax.random.PRNGKey(0))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(again), jax.tree_util.tree_leaves(zero)))
+
+
+def test_saved_policy_loads_back_equal_and_flies_as_the_squashed_mean(tmp_path):
+    nets, params = networks_for(TINY, jax.random.PRNGKey(5))
+    save_policy(tmp_path / "policy", params, TINY, {"iteration": 7})
+    policy_fn, loaded, meta = load_policy(tmp_path)  # a run folder resolves to its policy/
+    assert meta["iteration"] == 7 and meta["directory"] == str(tmp_path / "policy")
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(loaded)):
+        np.testing.assert_array_equal(a, b)
+    # Equal networks give equal, equally hashed policies: the harness's compile cache key.
+    assert policy_fn == DeterministicPolicy(nets) and hash(policy_fn) == hash(DeterministicPolicy(nets))
+    obs = jnp.linspace(-1.0, 1.0, OBS_SIZE)
+    np.testing.assert_allclose(policy_fn(loaded, obs), np.tanh(nets.mean(params, obs)), atol=1e-7)
+    # The policy's config hashes as the config itself: a run and an evaluation of it agree.
+    assert config_hash(meta["config"]) == config_hash(TINY) and len(config_hash(TINY)) == 12
+
+
+def test_a_policy_whose_parameters_do_not_match_its_config_is_refused(tmp_path):
+    _, params = networks_for(TINY)
+    save_policy(tmp_path, params, TINY)
+    meta = json.loads((tmp_path / POLICY_META).read_text())
+    meta["config"]["hidden"] = [8, 6]
+    (tmp_path / POLICY_META).write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="parameter shapes do not match|truncated or foreign"):
+        load_policy(tmp_path)
