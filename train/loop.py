@@ -19,6 +19,7 @@ import numpy as np
 from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer
 from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
+from icarus_jax.envs.rewards import RewardParams
 from icarus_jax.envs.stages import stages_for
 from icarus_jax.errors import ConfigError
 from icarus_jax.progress import ProgressBar, rewind_metrics
@@ -56,6 +57,7 @@ def validated(config: TrainConfig) -> TrainConfig:
 
 def env_for(config: TrainConfig) -> RacingEnv:
     return make_env(stages=stages_for(config), action_mode=config.action_mode,
+                    reward=RewardParams(stall_penalty=config.stall_penalty),
                     max_episode_steps=config.max_episode_steps)
 
 
