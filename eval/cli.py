@@ -16,12 +16,11 @@ import argparse
 import dataclasses
 import importlib.util
 import os
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from icarus_jax.errors import CliError, OneLineParser
+from icarus_jax.errors import CliError, OneLineParser, run_cli
 from icarus_jax.runtime import configure
 
 PROG = "python -m icarus_jax.eval"
@@ -101,11 +100,7 @@ def _load_policy(path: str) -> tuple[Any, Any, Mapping[str, Any]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The CLI; returns the exit status."""
-    try:
-        return _run(build_parser().parse_args(argv))
-    except CliError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
+    return run_cli(PROG, build_parser(), _run, argv)
 
 
 def _run(args: argparse.Namespace) -> int:

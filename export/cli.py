@@ -15,11 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from icarus_jax.errors import CliError, OneLineParser
+from icarus_jax.errors import CliError, OneLineParser, run_cli
 
 PROG = "python -m icarus_jax.export"
 REFERENCE_FILE = "icarus_obs.py"
@@ -76,11 +75,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The CLI; returns the exit status."""
-    try:
-        return _run(build_parser().parse_args(argv))
-    except CliError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
+    return run_cli(PROG, build_parser(), _run, argv)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -5,6 +5,8 @@ use it)."""
 from __future__ import annotations
 
 import argparse
+import sys
+from collections.abc import Sequence
 from typing import Any, Callable, NoReturn
 
 
@@ -30,3 +32,13 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         raise CliError(f"{message} (see --help)")
+
+
+def run_cli(prog: str, parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int],
+            argv: Sequence[str] | None = None) -> int:
+    """Parse `argv` and `run` it; a CliError becomes one line on stderr and exit status 2."""
+    try:
+        return run(parser.parse_args(argv))
+    except CliError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return 2
