@@ -94,6 +94,8 @@ def executed(tmp_path_factory):
         mp.setenv("JAX_COMPILATION_CACHE_DIR", cache)
         mp.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
         mp.setenv("PYTHONUNBUFFERED", "1")
+        # The checkout under test, not whichever copy is installed (a worktree's own code).
+        mp.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(NOTEBOOK.parents[1]), os.environ.get("PYTHONPATH")])))
         client = nbclient.NotebookClient(nb, km=km, timeout=600, resources={"metadata": {"path": str(run)}})
         t0 = time.monotonic()
         client.execute()  # raises CellExecutionError, with the traceback, if any cell fails
