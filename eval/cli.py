@@ -5,8 +5,8 @@
     python -m icarus_jax.eval --pilot scripted --plot out/alpha.png --video out/alpha.mp4
 
 Prints the KPI table and grade. Bad input gets one line on stderr and exit status 2. Checkpoints
-load through `icarus_jax.checkpoint.load_policy(path) -> (policy_fn, params, meta)`, imported only
-when a checkpoint is scored. JAX and MuJoCo are imported after MuJoCo's headless OpenGL backend
+load through `icarus_jax.train.policy.load_policy(path) -> (policy_fn, params, meta)`, imported
+only when a checkpoint is scored. JAX and MuJoCo are imported after MuJoCo's headless OpenGL backend
 has been chosen, so `--video` works without a display.
 """
 
@@ -14,32 +14,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.resources
 import importlib.util
 import os
-import sys
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any, NoReturn
+from typing import Any
 
+from icarus_jax.errors import CliError, OneLineParser, run_cli
 from icarus_jax.runtime import configure
 
 PROG = "python -m icarus_jax.eval"
 COURSES = ("track_alpha", "random", "random_max")  # harness.COURSES, without importing JAX here
 
 
-class CliError(Exception):
-    """Bad input or an unusable environment: reported in one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line instead of usage + message
-        raise CliError(f"{message} (see --help)")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Score a policy on the Track Alpha benchmark "
-                "(100 fixed seeds, one compiled vmapped rollout) and print its KPIs and grade.")
+    p = OneLineParser(prog=PROG, description="Score a policy on the Track Alpha benchmark "
+                      "(100 fixed seeds, one compiled vmapped rollout) and print its KPIs and grade.")
     p.add_argument("target", nargs="?", metavar="RUN_OR_CHECKPOINT",
                    help="a training run directory or a checkpoint to score")
     p.add_argument("--pilot", choices=("scripted",), help="score the scripted reference pilot")
@@ -88,30 +78,20 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def _pretrained_path() -> str:
-    """Where the shipped policy lives: the checkpoint module's say, else icarus_jax/pretrained."""
-    checkpoint = _checkpoint_module()
-    finder = getattr(checkpoint, "pretrained_path", None)
-    path = os.fspath(finder()) if callable(finder) else str(importlib.resources.files("icarus_jax") / "pretrained")
+    """Where the shipped policy lives (icarus_jax/pretrained)."""
+    from icarus_jax.train.policy import pretrained_path
+    path = os.fspath(pretrained_path())
     if not os.path.exists(path):
         raise CliError(f"no pretrained policy in this install (looked for {path})")
     return path
 
 
-def _checkpoint_module():
-    try:
-        return importlib.import_module("icarus_jax.checkpoint")
-    except ImportError as err:
-        raise CliError(f"cannot load checkpoints: icarus_jax.checkpoint is not importable ({err})") from err
-
-
 def _load_policy(path: str) -> tuple[Any, Any, Mapping[str, Any]]:
-    loader = getattr(_checkpoint_module(), "load_policy", None)
-    if loader is None:
-        raise CliError("cannot load checkpoints: icarus_jax.checkpoint has no load_policy")
-    checkpoint_error = getattr(_checkpoint_module(), "CheckpointError", ())
+    from icarus_jax.checkpoint import CheckpointError
+    from icarus_jax.train.policy import load_policy
     try:
-        policy_fn, params, meta = loader(path)
-    except checkpoint_error as err:  # its one line names the file and what is wrong with it
+        policy_fn, params, meta = load_policy(path)
+    except CheckpointError as err:  # its one line names the file and what is wrong with it
         raise CliError(str(err)) from None
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise CliError(f"{path}: cannot load a policy ({type(err).__name__}: {err})") from None
@@ -120,11 +100,7 @@ def _load_policy(path: str) -> tuple[Any, Any, Mapping[str, Any]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The CLI; returns the exit status."""
-    try:
-        return _run(build_parser().parse_args(argv))
-    except CliError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
+    return run_cli(PROG, build_parser(), _run, argv)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -134,7 +110,8 @@ def _run(args: argparse.Namespace) -> int:
     configure_headless_gl()
     configure()  # compilation cache, quiet MJX import (after the GL choice: it imports mujoco)
 
-    from icarus_jax.eval import harness
+    from icarus_jax.eval import harness, report
+    from icarus_jax.eval.rollout import evaluate
 
     if args.pilot == "scripted":
         from icarus_jax.eval.pilot import as_arrays, gains_for_course, scripted_policy
@@ -153,22 +130,22 @@ def _run(args: argparse.Namespace) -> int:
     record = any(x is not None for x in (args.trajectories, args.plot, args.video))
     t0 = time.perf_counter()
     try:
-        result = harness.evaluate(
+        result = evaluate(
             policy_fn, params, episodes=args.episodes or harness.N_EPISODES_DEFAULT, course=args.course,
             max_steps=args.max_steps or harness.MAX_STEPS, action_mode=action_mode, trajectories=record)
     except ValueError as err:
         raise CliError(str(err)) from err
     wall = time.perf_counter() - t0
     print(f"policy: {label}")
-    print(harness.kpi_table(result))
+    print(report.kpi_table(result))
     print(f"evaluated in {wall:.1f} s (compile {result.timing['compile_s']:.1f} s, "
           f"run {result.timing['run_s']:.1f} s)")
 
     try:
         if args.json:
-            print(f"wrote {harness.write_results(result, args.json, checkpoint=checkpoint, config=config)}")
+            print(f"wrote {report.write_results(result, args.json, checkpoint=checkpoint, config=config)}")
         if args.trajectories:
-            print(f"wrote {harness.write_trajectories(result, args.trajectories)}")
+            print(f"wrote {report.write_trajectories(result, args.trajectories)}")
         if args.plot:
             from icarus_jax.eval.plots import companion_path, plot_gate_reach, plot_trajectories
             print(f"wrote {plot_trajectories(result, args.plot)}")

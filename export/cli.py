@@ -15,27 +15,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
+
+from icarus_jax.errors import CliError, OneLineParser, run_cli
 
 PROG = "python -m icarus_jax.export"
 REFERENCE_FILE = "icarus_obs.py"
 
 
-class CliError(Exception):
-    """Bad input: reported in one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line instead of usage + message
-        raise CliError(f"{message} (see --help)")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Export the deterministic policy (tanh of the mean) to ONNX "
-                "and/or dependency-free C99, with its interface as JSON and a NumPy observation builder.")
+    p = OneLineParser(prog=PROG, description="Export the deterministic policy (tanh of the mean) to ONNX "
+                      "and/or dependency-free C99, with its interface as JSON and a NumPy observation builder.")
     p.add_argument("target", nargs="?", metavar="RUN_OR_CHECKPOINT",
                    help="a training run directory, its best/ or policy/ folder, or a policy file")
     p.add_argument("--pretrained", action="store_true", help="export the policy shipped in the package")
@@ -84,16 +75,12 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The CLI; returns the exit status."""
-    try:
-        return _run(build_parser().parse_args(argv))
-    except CliError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
+    return run_cli(PROG, build_parser(), _run, argv)
 
 
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
-    from icarus_jax.checkpoint import pretrained_path
+    from icarus_jax.train.policy import pretrained_path
     from icarus_jax.runfiles import atomic_write
     from icarus_jax.export import c_code, interface, weights
 
