@@ -13,8 +13,9 @@ attempt runs `timeout -s TERM T python -m icarus_jax.train ...` with T drawn uni
 [--min-s, --max-s]: the signal lands anywhere, in imports, compilation, a chunk or a save (where
 the SIGTERM handler is not installed yet, it kills the process). `--signal KILL` or `mixed` sends
 SIGKILL instead, or each in turn. An attempt must end by the timeout or by finishing, never with
-an error. Prints one JSON summary (also written to --json) and exits 1 unless the interrupted run
-and the uninterrupted one end with identical checkpoints, policies and metrics (wall_s aside).
+an error. Prints one JSON summary (also written to --json) and exits 1 unless at least one attempt
+was signalled and the interrupted run and the uninterrupted one end with identical checkpoints,
+policies and metrics (wall_s aside).
 """
 
 from __future__ import annotations
@@ -123,7 +124,9 @@ def soak(train_args: list[str], out: Path, min_s: float, max_s: float, signal_mo
               "attempts_without_progress": sum(a["iteration"][0] == a["iteration"][1] for a in attempts),
               "interrupted_wall_s": round(interrupted_wall, 1), "reference_wall_s": round(reference_wall, 1),
               **compare(interrupted, reference), "log": attempts}
-    result["ok"] = result["state_equal"] and result["policy_equal"] and result["metrics_equal"]
+    # A soak whose one attempt ran to the end before its timeout tested nothing: not ok.
+    result["ok"] = (result["signalled"] >= 1 and result["state_equal"] and result["policy_equal"]
+                    and result["metrics_equal"])
     return result
 
 

@@ -1,8 +1,8 @@
 """The RacingRewardShaper: eight modular reward terms, each a pure function of arrays.
 
 The formulas are the seed's (`shared/seed/inside-the-training-loop.txt`), plus a ninth named
-term, `stall`, charged when the gate-time budget expires (the seed truncated those episodes,
-which made stalling free). Dense terms are rates
+term, `stall`, charged when the gate-time budget expires (off by default: the seed truncated
+those episodes, which made stalling free). Dense terms are rates
 per second of flight: the shaper multiplies them by the control period, so changing the control
 rate does not change what a second of good flying earns. Event terms (gate, crash) are per event.
 `shape_reward` returns the total and every term by name, for `reward/<name>` logging.
@@ -39,10 +39,11 @@ class RewardParams:
     crash_speed_scale: float = 0.3
     crash_progress_discount: float = 0.3
     min_penalty_fraction: float = 0.2
-    # On gate-time-budget expiry: this fraction of the crash penalty a zero-speed crash with the
-    # same progress would pay. Without it, hovering until the budget runs out costs nothing while
-    # a crash costs ~10, and PPO learns to hover after a hard promotion (measured, BENCHMARKS.md).
-    stall_penalty: float = 1.0
+    # On gate-time-budget expiry: this fraction of the penalty a zero-speed crash with the same
+    # progress would pay. At 0 (the default, the behaviour before the term existed) hovering until
+    # the budget runs out costs nothing while a crash costs ~10, and the GPU sweep of session 2
+    # learned to hover after promotions; whether a penalty fixes that is not measured yet.
+    stall_penalty: float = 0.0
 
 
 @struct.dataclass

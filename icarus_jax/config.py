@@ -46,7 +46,7 @@ class TrainConfig:
     hidden: tuple[int, ...] = (256, 256)
     init_log_std: float = -0.5
     reward_scale: float = 1.0
-    stall_penalty: float = 1.0  # x a zero-speed crash's penalty when the gate-time budget expires
+    stall_penalty: float = 0.0  # x a zero-speed crash's penalty when the gate-time budget expires
     normalize_advantage: bool = True
     # host loop
     iterations_per_chunk: int = 10  # train iterations per compiled call (one progress update)
@@ -125,14 +125,10 @@ class TrainConfig:
         unknown = sorted(set(data) - names)
         if unknown:
             raise ConfigError(f"unknown config field(s) {', '.join(unknown)}")
-        data = {**_ADDED_FIELDS, **data}
+        data = dict(data)
         if "hidden" in data:
             data["hidden"] = tuple(data["hidden"])
         return cls(**data)
-
-
-# Fields added after runs were written: the value that reproduces a run whose config.json lacks one.
-_ADDED_FIELDS: dict[str, Any] = {"stall_penalty": 0.0}
 
 
 # On --resume a flag may change these fields: none changes a shape or a structure in the
@@ -195,10 +191,13 @@ PRESETS: dict[str, TrainConfig] = {
         eval_every_chunks=0, eval_episodes=8, max_episode_steps=400),
 }
 
-# The CPU form of the default preset: measured to learn stage 0 on a 2-core CPU in minutes.
+# The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU (session 1
+# measured ~59 s per million env steps there, S at 15.2M steps): 15M env steps, a periodic
+# evaluation every 60 chunks (2.46M steps) so that best/ exists.
 CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=4,
                                              update_epochs=4, iterations_per_chunk=5,
-                                             checkpoint_every_chunks=10, eval_every_chunks=0)
+                                             checkpoint_every_chunks=10, eval_every_chunks=60,
+                                             total_steps=15_000_000)
 
 
 def resolve_for_backend(config: TrainConfig, preset: str, backend: str,

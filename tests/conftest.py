@@ -20,7 +20,9 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 @pytest.fixture(scope="session")
 def env():
     from icarus_jax.envs import make_env
-    return make_env()
+    from icarus_jax.envs.rewards import RewardParams
+    # The stall term switched on (it is off by default), so the budget-expiry test sees it.
+    return make_env(reward=RewardParams(stall_penalty=1.0))
 
 
 # Pool sizes of the shared auto-reset batches: the scripted 8 envs finish more often than 8 times

@@ -239,3 +239,23 @@ def test_cli_help_names_each_fields_default_once():
         flag = "--" + f.name.replace("_", "-")
         shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else str(f.default)
         assert text.count(f"{flag} V (default: {shown})") == 1, flag
+
+
+def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
+    from icarus_jax.config import resolve_for_backend
+    from icarus_jax.train.cli import expected_duration
+
+    cpu = resolve_for_backend(PRESETS["default"], "default", "cpu", set())
+    assert (cpu.num_envs, cpu.total_steps) == (256, 15_000_000)
+    assert 0 < cpu.eval_every_chunks * cpu.iterations_per_chunk * cpu.steps_per_iteration < cpu.total_steps
+    # fields the user set are kept; the GPU and other presets are untouched
+    mine = resolve_for_backend(dataclasses.replace(PRESETS["default"], total_steps=123), "default", "cpu",
+                               {"total_steps"})
+    assert mine.total_steps == 123 and mine.num_envs == 256
+    assert resolve_for_backend(PRESETS["default"], "default", "gpu", set()) == PRESETS["default"]
+    assert resolve_for_backend(PRESETS["smoke"], "smoke", "cpu", set()) == PRESETS["smoke"]
+    note = expected_duration("default", "cpu", set(), cpu)
+    minutes = float(note.split("about ")[1].split(" min")[0])
+    assert 5 <= minutes <= 20 and "2-core CPU" in note
+    assert expected_duration("default", "cpu", {"num_envs"}, cpu) is None  # not the measured shapes
+    assert expected_duration("smoke", "cpu", set(), PRESETS["smoke"]) is None

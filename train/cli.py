@@ -18,6 +18,26 @@ EXIT_DIVERGED = 3
 EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last good checkpoint is kept
 
 
+# What the default preset's run took, launch to exit, on the machines it was measured on
+# (BENCHMARKS.md): seconds per million env steps, and the machine. Printed as the expected duration.
+MEASURED_DEFAULT_RUN = {
+    "cpu": (61.0, "a 2-core CPU"),
+    "gpu": (0.50, "one H100"),
+}
+SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "hidden", "action_mode")
+
+
+def expected_duration(preset: str, backend: str, explicit: set[str], config: TrainConfig) -> str | None:
+    """'about N min on MACHINE (measured)' for the default preset's shapes, else None."""
+    if preset != "default" or backend not in MEASURED_DEFAULT_RUN or explicit & set(SHAPE_FIELDS):
+        return None
+    s_per_m, machine = MEASURED_DEFAULT_RUN[backend]
+    minutes = s_per_m * config.total_steps / 1e6 / 60
+    shown = f"{minutes:.0f} min" if minutes >= 2 else f"{60 * minutes:.0f} s"
+    return (f"expected: about {shown} on {machine}, as measured there (the progress line shows this "
+            "machine's ETA)")
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, exit 2, no usage wall
         self.exit(EXIT_BAD_INPUT, f"error: {message} (see --help)\n")
@@ -122,6 +142,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  {config.num_envs} envs x {config.unroll_length} steps, {config.num_iterations} "
                   f"iterations, {config.total_steps:,} env steps"
                   + (f" per seed, {n_seeds} seeds" if n_seeds else ""), flush=True)
+            note = expected_duration(args.preset or "default", backend, set(field_flags(args)), config)
+            if note and not n_seeds:
+                print(f"  {note}", flush=True)
         if n_seeds is not None or (args.resume and is_sweep(run_dir)):
             summary = train_sweep(config if config is not None else TrainConfig(), run_dir, n_seeds=n_seeds,
                                   resume=bool(args.resume), overrides=overrides,
