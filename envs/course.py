@@ -1,5 +1,7 @@
 """Gate courses: drawing a fresh course per reset, Track Alpha, and the exact gate geometry.
 
+Courses are padded to a `max_gates` chosen when the env is built (MAX_GATES = 10 for the default
+curriculum, more for long tracks and multi-lap races): every array's length is that static shape.
 A gate is a square aperture of side `size` in its local y-z plane; its local +x axis (yaw about
 world z) is the direction of travel, so the approach side is local x < 0. Passage and crashes are
 decided geometrically in the gate's frame, never by MJX contacts.
@@ -28,11 +30,11 @@ TRACK_ALPHA_GATE_SIZE_M = 1.2
 
 @struct.dataclass
 class Course:
-    """One course padded to MAX_GATES gates; slots >= n_gates are unused and parked."""
+    """One course padded to `max_gates` gates (the arrays' length); slots >= n_gates are parked."""
 
-    pos: jax.Array  # (MAX_GATES, 3) gate centres, world frame, m
-    yaw: jax.Array  # (MAX_GATES,) direction of travel through each gate, rad
-    size: jax.Array  # (MAX_GATES,) aperture side, m
+    pos: jax.Array  # (max_gates, 3) gate centres, world frame, m
+    yaw: jax.Array  # (max_gates,) direction of travel through each gate, rad
+    size: jax.Array  # (max_gates,) aperture side, m
     n_gates: jax.Array  # () int32
     start_pos: jax.Array  # (3,) drone start, m
     start_yaw: jax.Array  # () drone start heading, rad
@@ -40,13 +42,18 @@ class Course:
     bounds_hi: jax.Array  # (3,)
 
     @property
+    def max_gates(self) -> int:
+        """The padded gate count: a static shape, not data (one unbatched course)."""
+        return self.yaw.shape[-1]
+
+    @property
     def mask(self) -> jax.Array:
-        """(MAX_GATES,) True for the gates that are part of the course."""
-        return jnp.arange(MAX_GATES) < self.n_gates
+        """(max_gates,) True for the gates that are part of the course."""
+        return jnp.arange(self.max_gates) < self.n_gates
 
 
 def _finish(pos, yaw, size, n_gates, start_pos, start_yaw) -> Course:
-    mask = jnp.arange(MAX_GATES) < n_gates
+    mask = jnp.arange(yaw.shape[-1]) < n_gates
     pos = jnp.where(mask[:, None], pos, jnp.array([0.0, 0.0, PARKED_Z_M]))
     big = 1e6
     lo = jnp.minimum(jnp.min(jnp.where(mask[:, None], pos, big), 0), start_pos)
@@ -58,14 +65,14 @@ def _finish(pos, yaw, size, n_gates, start_pos, start_yaw) -> Course:
                   bounds_lo=lo, bounds_hi=hi)
 
 
-def _circle(n_gates, radius, height):
+def _circle(n_gates, radius, height, max_gates: int = MAX_GATES):
     """Gates evenly spaced counter-clockwise on a circle about the origin, each facing along it.
 
     The start sits on the circle half a gate gap before gate 0, heading along the circle.
     """
-    i = jnp.arange(MAX_GATES)
+    i = jnp.arange(max_gates)
     theta = 2 * jnp.pi * i / n_gates
-    pos = jnp.stack([radius * jnp.cos(theta), radius * jnp.sin(theta), jnp.full(MAX_GATES, height)], -1)
+    pos = jnp.stack([radius * jnp.cos(theta), radius * jnp.sin(theta), jnp.full(max_gates, height)], -1)
     yaw = theta + jnp.pi / 2
     a0 = -jnp.pi / n_gates
     start = jnp.array([radius * jnp.cos(a0), radius * jnp.sin(a0), height])
@@ -79,49 +86,70 @@ def track_alpha() -> Course:
     return _finish(pos, yaw, size, TRACK_ALPHA_N_GATES, start, start_yaw)
 
 
-def build_gates(stage: StageTable, key: jax.Array) -> Course:
+def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
+                track: Course | None = None, track_lap_gates: int = 1) -> Course:
     """Draw a fresh course for one stage row (`StageTable.at(i)`), with the seed's IID noise.
 
     Every layout is computed and the stage's is selected, so the layout is data, not a branch.
+    `track` (a Course of `max_gates` slots, e.g. `envs.tracks.to_course`) is what the "track"
+    layout draws: its gates, start and heading with the stage's noise on top. A multi-lap race
+    repeats one lap of `track_lap_gates` gates, and a gate keeps its noise in every lap (it is
+    one physical gate). Without a track (the default curriculum) that layout is not compiled.
     """
     k_turn, k_noise, k_yaw, k_size, k_start, k_head = jax.random.split(key, 6)
-    i = jnp.arange(MAX_GATES, dtype=jnp.float32)
+    i = jnp.arange(max_gates, dtype=jnp.float32)
     n = stage.n_gates
-    zeros = jnp.zeros(MAX_GATES)
-    height = jnp.full(MAX_GATES, stage.height)
+    zeros = jnp.zeros(max_gates)
+    height = jnp.full(max_gates, stage.height)
     # straight: along +x; slalom: alternating y offsets; both face +x.
     straight = jnp.stack([stage.spacing * (i + 1), zeros, height], -1)
     slalom = straight.at[:, 1].set(stage.lateral * jnp.where(i % 2 == 0, 1.0, -1.0))
     # random: a walk of `spacing` steps turning up to `lateral` degrees per gate.
     max_turn = stage.lateral * jnp.pi / 180
-    turns = jax.random.uniform(k_turn, (MAX_GATES,), minval=-max_turn, maxval=max_turn)
+    turns = jax.random.uniform(k_turn, (max_gates,), minval=-max_turn, maxval=max_turn)
     heading = jnp.cumsum(turns.at[0].set(turns[0] * 0.5))
     steps = stage.spacing * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)
     walk = jnp.cumsum(steps, axis=0) + jnp.array([0.0, 0.0, 1.0]) * stage.height
     # circle: Track Alpha's family, radius chosen so neighbouring gates are `spacing` apart.
     radius = stage.spacing / (2 * jnp.sin(jnp.pi / n))
-    c_pos, c_yaw, c_start, c_start_yaw = _circle(n, radius, stage.height)
+    c_pos, c_yaw, c_start, c_start_yaw = _circle(n, radius, stage.height, max_gates)
 
     layout = stage.layout
     pos = jnp.select(
         [layout == Layout.STRAIGHT, layout == Layout.SLALOM, layout == Layout.RANDOM],
         [straight, slalom, walk], c_pos)
     yaw = jnp.select([layout == Layout.RANDOM, layout == Layout.CIRCLE], [heading, c_yaw], zeros)
+    size = jnp.full(max_gates, stage.gate_size)
     is_circle = layout == Layout.CIRCLE
     start_pos = jnp.where(is_circle, c_start, jnp.array([0.0, 0.0, 1.0]) * stage.height)
 
-    noise = jax.random.uniform(k_noise, (MAX_GATES, 3), minval=-1.0, maxval=1.0)
+    noise = jax.random.uniform(k_noise, (max_gates, 3), minval=-1.0, maxval=1.0)
+    yaw_noise = jax.random.uniform(k_yaw, (max_gates,), minval=-1.0, maxval=1.0)
+    size_noise = jax.random.uniform(k_size, (max_gates,), minval=-1.0, maxval=1.0)
+    if track is not None:  # settled when building: the default curriculum compiles none of this
+        is_track = layout == Layout.TRACK
+        pos = jnp.where(is_track, track.pos, pos)
+        yaw = jnp.where(is_track, track.yaw, yaw)
+        size = jnp.where(is_track, track.size, size)
+        start_pos = jnp.where(is_track, track.start_pos, start_pos)
+        # every lap's copy of a gate moves with the same draw (for one lap this is the identity)
+        gate_of_lap = jnp.where(is_track, jnp.arange(max_gates) % track_lap_gates, jnp.arange(max_gates))
+        noise, yaw_noise, size_noise = noise[gate_of_lap], yaw_noise[gate_of_lap], size_noise[gate_of_lap]
+
     pos = pos + noise * jnp.stack([stage.pos_noise_xy, stage.pos_noise_xy, stage.pos_noise_z])
     pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], MIN_GATE_Z_M))
-    yaw = yaw + jax.random.uniform(k_yaw, (MAX_GATES,), minval=-1.0, maxval=1.0) * stage.yaw_noise_rad
-    size = stage.gate_size + jax.random.uniform(k_size, (MAX_GATES,), minval=-1.0, maxval=1.0) * stage.size_noise
+    yaw = yaw + yaw_noise * stage.yaw_noise_rad
+    size = size + size_noise * stage.size_noise
 
     start_pos = start_pos + jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0) * stage.start_noise_m
     start_pos = start_pos.at[2].set(jnp.maximum(start_pos[2], MIN_GATE_Z_M))
     to_first = pos[0] - start_pos
     # Facing gate 1; on a circle, along the circle as Track Alpha starts (9 degrees off gate 1 for
-    # 10 gates), so that a circle stage with Track Alpha's numbers draws exactly Track Alpha.
+    # 10 gates), so that a circle stage with Track Alpha's numbers draws exactly Track Alpha; on a
+    # track, its file's heading.
     start_yaw = jnp.where(is_circle, c_start_yaw, jnp.arctan2(to_first[1], to_first[0]))
+    if track is not None:
+        start_yaw = jnp.where(layout == Layout.TRACK, track.start_yaw, start_yaw)
     start_yaw = start_yaw + jax.random.uniform(k_head, (), minval=-1.0, maxval=1.0) * stage.heading_noise_rad
     return _finish(pos, yaw, size, n, start_pos, start_yaw)
 
@@ -273,7 +301,7 @@ def course_events(course: Course, next_gate: jax.Array, p0: jax.Array, p1: jax.A
     crossings = jax.vmap(gate_crossing, in_axes=(None, None, 0, 0, 0, None))(
         p0, p1, course.pos, course.yaw, course.size, radius_m)
     active = course.mask
-    is_next = jnp.arange(MAX_GATES) == next_gate
+    is_next = jnp.arange(course.max_gates) == next_gate
     passed_next = jnp.any(crossings.passed & is_next & active)
     crashed_frame = jnp.any(active & crossings.frame_hit)
     # The segment's height is linear, so its lowest point is an end; p0 was checked last step.

@@ -20,7 +20,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-MAX_GATES = 10
+MAX_GATES = 10  # gate slots of the default curriculum's courses (its largest stage)
+MAX_RACE_GATES = 32  # the most gates any env holds: a track's whole race, laps unrolled
 GRAVITY_MPS2 = 9.81
 
 

@@ -27,12 +27,13 @@ from mujoco import mjx
 from icarus_jax.envs.course import Course, build_gates, course_events
 from icarus_jax.envs.curriculum import scheduled_params
 from icarus_jax.envs.drone import (
-    MAX_GATES, ActionMode, Drone, DroneParams, DynamicsScale, quat_to_mat, yaw_to_quat)
+    MAX_GATES, MAX_RACE_GATES, ActionMode, Drone, DroneParams, DynamicsScale, quat_to_mat, yaw_to_quat)
 from icarus_jax.envs.observation import OBS_SIZE, observe
 from icarus_jax.envs.outcome import EpisodeOutcome, brax_info
 from icarus_jax.envs.rewards import REWARD_TERMS, RewardParams, shape_reward
 from icarus_jax.envs.smoothing import JerkStats, ema_filter, step_jerk, update_jerk
-from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig, stack_stages
+from icarus_jax.envs.stages import DEFAULT_STAGES, Layout, StageConfig, stack_stages
+from icarus_jax.envs.tracks import Track, to_course
 
 ACTION_SIZE = 4
 GUST_TAU_S = 1.0  # Ornstein-Uhlenbeck correlation time of gusts
@@ -58,8 +59,8 @@ class RaceState:
     steps_since_gate: jax.Array  # () int32
     episode_return: jax.Array  # ()
     jerk: JerkStats
-    gate_speed: jax.Array  # (MAX_GATES,) m/s at each gate passage (0 until passed)
-    gate_step: jax.Array  # (MAX_GATES,) int32 control step of each passage (-1 until passed)
+    gate_speed: jax.Array  # (max_gates,) m/s at each gate passage (0 until passed)
+    gate_step: jax.Array  # (max_gates,) int32 control step of each passage (-1 until passed)
     key: jax.Array
 
 
@@ -75,17 +76,44 @@ class EpisodeStart:
     race: RaceState
 
 
+def required_gates(stages: tuple[StageConfig, ...], track: Track | None = None) -> int:
+    """The gate slots an env of these stages (and track) holds: MAX_GATES at least, so the default
+    curriculum's shapes (and its random draws) never change, more for long races."""
+    return max([MAX_GATES, *(s.n_gates for s in stages)] + ([track.n_race_gates] if track is not None else []))
+
+
 class RacingEnv(Env):
-    """Gate racing for one MJX quadrotor, one episode. Build with `make_env`."""
+    """Gate racing for one MJX quadrotor, one episode. Build with `make_env`.
+
+    `track` (an `envs.tracks.Track`) is what stages of layout "track" race (each reset draws it
+    anew with the stage's noise); every course holds `max_gates` slots, a static shape chosen here
+    from the stages and the track (`required_gates`).
+    """
 
     def __init__(self, stages: tuple[StageConfig, ...] = DEFAULT_STAGES,
                  action_mode: ActionMode | str = ActionMode.CTBR,
                  drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
-                 max_episode_steps: int = 1000):
+                 max_episode_steps: int = 1000, track: Track | None = None, max_gates: int | None = None):
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps={max_episode_steps}: must be >= 1")
         self.stages = tuple(stages)
         self.table = stack_stages(self.stages)
+        needed = required_gates(self.stages, track)
+        self.max_gates = needed if max_gates is None else int(max_gates)
+        if not needed <= self.max_gates <= MAX_RACE_GATES:
+            raise ValueError(f"max_gates={self.max_gates}: must be in [{needed}, {MAX_RACE_GATES}] "
+                             "for these stages and track")
+        track_stages = [i for i, s in enumerate(self.stages) if s.layout == Layout.TRACK.name.lower()]
+        if track_stages and track is None:
+            raise ValueError(f"stages[{track_stages[0]}] races a track: make_env(..., track=...)")
+        for i in track_stages:
+            if self.stages[i].n_gates != track.n_race_gates:
+                raise ValueError(f"stages[{i}].n_gates={self.stages[i].n_gates}: the track "
+                                 f"{track.name!r} races {track.n_race_gates} gates")
+        self.track = track if track_stages else None
+        self.track_course = None
+        if self.track is not None:
+            self.track_course = to_course(self.track, self.max_gates)
         self.drone = Drone(drone, ActionMode(action_mode))
         self.params = drone
         self.reward_params = reward
@@ -129,7 +157,8 @@ class RacingEnv(Env):
         stage = jnp.asarray(stage, jnp.int32)
         k_course, k_wind_dir, k_wind_mag, k_dyn, k_next = jax.random.split(key, 5)
         row = self.table.at(stage)
-        course = build_gates(row, k_course)
+        course = build_gates(row, k_course, self.max_gates, self.track_course,
+                             len(self.track.gates) if self.track is not None else 1)
         angle = jax.random.uniform(k_wind_dir, (), minval=-jnp.pi, maxval=jnp.pi)
         magnitude = jax.random.uniform(k_wind_mag, ()) * row.wind_max_mps * MEAN_WIND_FRACTION
         wind_mean = magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle), 0.0])
@@ -146,8 +175,8 @@ class RacingEnv(Env):
             gust=jnp.zeros((3,)), dyn=dyn, prev_raw=zeros4, prev_applied=zeros4,
             prev_prev_applied=zeros4, gates_passed=jnp.zeros((), jnp.int32),
             steps=jnp.zeros((), jnp.int32), steps_since_gate=jnp.zeros((), jnp.int32),
-            episode_return=jnp.zeros(()), jerk=JerkStats.zero(), gate_speed=jnp.zeros((MAX_GATES,)),
-            gate_step=jnp.full((MAX_GATES,), -1, jnp.int32), key=k_next)
+            episode_return=jnp.zeros(()), jerk=JerkStats.zero(), gate_speed=jnp.zeros((self.max_gates,)),
+            gate_step=jnp.full((self.max_gates,), -1, jnp.int32), key=k_next)
         budget = scheduled_params(self.table, stage, speed_progress).gate_time_budget
         obs = self._observe(self._data0.replace(qpos=qpos, qvel=qvel), race, budget)
         return EpisodeStart(qpos=qpos, qvel=qvel, obs=obs, race=race)
@@ -155,7 +184,7 @@ class RacingEnv(Env):
     def state_from_start(self, start: EpisodeStart, speed_progress: jax.Array | float = 0.0) -> State:
         """The Brax State of an episode about to take its first step from `start`."""
         data = self.restart_data(self._data0, start)
-        outcome = EpisodeOutcome.start(start.race.course.n_gates, start.race.episode_stage)
+        outcome = EpisodeOutcome.start(start.race.course.n_gates, start.race.episode_stage, self.max_gates)
         info = {"speed_progress": jnp.asarray(speed_progress, jnp.float32), "race": start.race,
                 "outcome": outcome, **brax_info(outcome)}
         zero = jnp.zeros((), jnp.float32)
@@ -230,7 +259,7 @@ class RacingEnv(Env):
         timed_out = budget_expired | time_limit
         success = lap_complete & ~crashed
 
-        g = jnp.clip(next_gate, 0, MAX_GATES - 1)
+        g = jnp.clip(next_gate, 0, self.max_gates - 1)
         gate_pos = course.pos[g]
         reward, terms = shape_reward(
             self.reward_params, sched, dt_s=dt, passed=passed.astype(jnp.float32),
@@ -248,8 +277,8 @@ class RacingEnv(Env):
             motor_thrust=thrust, gust=gust, prev_raw=raw, prev_applied=applied, prev_prev_applied=prev,
             gates_passed=gates_passed, steps=steps, steps_since_gate=steps_since_gate,
             episode_return=race.episode_return + reward, jerk=jerk,
-            gate_speed=jnp.where(passed & (jnp.arange(MAX_GATES) == next_gate), speed, race.gate_speed),
-            gate_step=jnp.where(passed & (jnp.arange(MAX_GATES) == next_gate), steps, race.gate_step),
+            gate_speed=jnp.where(passed & (jnp.arange(self.max_gates) == next_gate), speed, race.gate_speed),
+            gate_step=jnp.where(passed & (jnp.arange(self.max_gates) == next_gate), steps, race.gate_step),
             key=key)
         obs = self._observe(data, race, sched.gate_time_budget)
         obs = jnp.where(jnp.isfinite(obs), obs, 0.0)
@@ -264,7 +293,7 @@ class RacingEnv(Env):
 
 def make_env(stages: tuple[StageConfig, ...] = DEFAULT_STAGES, action_mode: ActionMode | str = "ctbr",
              drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
-             max_episode_steps: int = 1000) -> RacingEnv:
-    """Build the racing env (MJX model put on the device once)."""
+             max_episode_steps: int = 1000, track: Track | None = None, max_gates: int | None = None) -> RacingEnv:
+    """Build the racing env (MJX model put on the device once); see RacingEnv for `track`."""
     return RacingEnv(stages=stages, action_mode=action_mode, drone=drone, reward=reward,
-                     max_episode_steps=max_episode_steps)
+                     max_episode_steps=max_episode_steps, track=track, max_gates=max_gates)

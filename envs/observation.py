@@ -89,7 +89,7 @@ def observe(*, pos: jax.Array, vel: jax.Array, rot: jax.Array, body_rate: jax.Ar
     euler = euler_from_mat(rot)
     idx = next_gate + jnp.arange(3)
     valid = (idx < course.n_gates).astype(jnp.float32)
-    safe = jnp.clip(idx, 0, MAX_GATES - 1)
+    safe = jnp.clip(idx, 0, course.max_gates - 1)
     gpos, gyaw, gsize = course.pos[safe], course.yaw[safe], course.size[safe]
     rel_world = gpos - pos
     rel_body = rel_world @ rot  # (3, 3): each row rot^T @ v
@@ -98,7 +98,7 @@ def observe(*, pos: jax.Array, vel: jax.Array, rot: jax.Array, body_rate: jax.Ar
     dist = jnp.linalg.norm(rel_world, axis=-1)
     v = valid[:, None]
     gate_block = jnp.concatenate([rel_body / POS_SCALE_M * v, normal_body * v], -1).reshape(-1)
-    g1 = jnp.clip(next_gate, 0, MAX_GATES - 1)
+    g1 = jnp.clip(next_gate, 0, course.max_gates - 1)
     local_pos = to_gate_frame(pos, course.pos[g1], course.yaw[g1]) * valid[0]
     local_vel = vector_to_gate_frame(vel, course.yaw[g1]) * valid[0]
     n = course.n_gates.astype(jnp.float32)
@@ -120,7 +120,7 @@ def observe(*, pos: jax.Array, vel: jax.Array, rot: jax.Array, body_rate: jax.Ar
         motor_thrust_frac * 2.0 - 1.0,
         jnp.stack([
             next_gate / n,
-            (n - next_gate) / MAX_GATES,
+            (n - next_gate) / MAX_GATES,  # a fixed scale (10), whatever the course's slots
             (gate_time_budget - steps_since_gate) / GATE_TIMER_SCALE_STEPS,
             steps / EPISODE_TIMER_SCALE_STEPS,
             pos[2] / ALT_SCALE_M,

@@ -12,7 +12,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from icarus_jax.envs.drone import MAX_GATES
 
 
 @struct.dataclass
@@ -32,8 +31,8 @@ class EpisodeOutcome:
     jerk_mean: jax.Array  # () float32 mean action jerk so far
     jerk_max: jax.Array  # () float32 largest action jerk so far
     episode_stage: jax.Array  # () int32 the curriculum stage this episode's course was drawn for
-    gate_speed: jax.Array  # (MAX_GATES,) m/s at each passage, 0 until passed
-    gate_step: jax.Array  # (MAX_GATES,) int32 control step of each passage, -1 until passed
+    gate_speed: jax.Array  # (max_gates,) m/s at each passage, 0 until passed
+    gate_step: jax.Array  # (max_gates,) int32 control step of each passage, -1 until passed
 
     @property
     def done(self) -> jax.Array:
@@ -46,16 +45,16 @@ class EpisodeOutcome:
         return jnp.minimum(self.gates_passed, self.n_gates - 1)
 
     @classmethod
-    def start(cls, n_gates: jax.Array, episode_stage: jax.Array) -> "EpisodeOutcome":
-        """The outcome of an episode that has not taken a step yet."""
+    def start(cls, n_gates: jax.Array, episode_stage: jax.Array, max_gates: int) -> "EpisodeOutcome":
+        """The outcome of an episode that has not taken a step yet (courses of `max_gates` slots)."""
         zero_b, zero_f, zero_i = jnp.zeros((), bool), jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32)
         return cls(
             gates_passed=zero_i, n_gates=jnp.asarray(n_gates, jnp.int32), crashed=zero_b,
             timed_out=zero_b, truncated=zero_b, lap_complete=zero_b, success=zero_b,
             episode_steps=zero_i, episode_time_s=zero_f, episode_return=zero_f, jerk_mean=zero_f,
             jerk_max=zero_f, episode_stage=jnp.asarray(episode_stage, jnp.int32),
-            gate_speed=jnp.zeros((MAX_GATES,), jnp.float32),
-            gate_step=jnp.full((MAX_GATES,), -1, jnp.int32))
+            gate_speed=jnp.zeros((max_gates,), jnp.float32),
+            gate_step=jnp.full((max_gates,), -1, jnp.int32))
 
 
 def brax_info(outcome: EpisodeOutcome) -> dict:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from icarus_jax.config import field_checker
-from icarus_jax.envs.drone import MAX_GATES
+from icarus_jax.envs.drone import MAX_RACE_GATES
 
 
 class Layout(enum.IntEnum):
@@ -25,6 +25,7 @@ class Layout(enum.IntEnum):
     SLALOM = 1
     RANDOM = 2
     CIRCLE = 3  # Track Alpha's family: gates evenly spaced on a circle, each facing along it
+    TRACK = 4  # a track's gates (envs/tracks.py), given to the env when it is built
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +33,7 @@ class StageConfig:
     """One curriculum stage: the seed's fields plus noise, wind, smoothing and reward pressure."""
 
     n_gates: int = 3
-    layout: str = "straight"  # "straight" | "slalom" | "random" | "circle"
+    layout: str = "straight"  # "straight" | "slalom" | "random" | "circle" | "track"
     spacing: float = 5.0  # m between consecutive gates (circle: the radius is derived from it)
     lateral: float = 0.0  # m, slalom's alternating y offset; random: max turn per gate in degrees
     height: float = 2.0  # m, nominal gate-centre altitude
@@ -67,8 +68,8 @@ class StageConfig:
         """Raise ConfigError (a ValueError) naming the field and its allowed range."""
         need = field_checker(self, f"{name}.")
 
-        need(1 <= self.n_gates <= MAX_GATES, "n_gates", f"in [1, {MAX_GATES}]")
-        need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle")
+        need(1 <= self.n_gates <= MAX_RACE_GATES, "n_gates", f"in [1, {MAX_RACE_GATES}]")
+        need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle|track")
         need(self.spacing > 0, "spacing", "> 0")
         need(self.height >= 0.5, "height", ">= 0.5 m")
         need(self.gate_size > 0.3, "gate_size", "> 0.3 m")

@@ -34,6 +34,7 @@ a reset; only the nominal layout is checked for overlaps.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import pathlib
@@ -44,15 +45,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from icarus_jax.envs.course import Course, MIN_GATE_Z_M, _finish
-from icarus_jax.envs.drone import GATE_DEPTH_M, GATE_FRAME_WIDTH_M, MAX_GATES
+from icarus_jax.envs.course import Course, MIN_GATE_Z_M, _finish, track_alpha
+from icarus_jax.envs.drone import GATE_DEPTH_M, GATE_FRAME_WIDTH_M, MAX_GATES, MAX_RACE_GATES
+from icarus_jax.envs.stages import StageConfig
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-MAX_RACE_GATES = 32  # gates in a whole race, laps included
 FLIGHT_AREA_XY_M = 100.0  # every gate frame and the start within |x|, |y| <= this
 FLIGHT_AREA_Z_M = 30.0  # ... and below this height
 MIN_START_Z_M = MIN_GATE_Z_M  # the drone starts at least this high
@@ -133,17 +134,60 @@ class Track:
 
 
 def to_course(track: Track, max_gates: int = MAX_GATES) -> Course:
-    """The race as an envs.course.Course: gates (laps unrolled) padded to `max_gates`, the rest parked."""
+    """The race as an envs.course.Course: gates (laps unrolled) padded to `max_gates`, the rest parked.
+
+    Track Alpha is defined once, by `envs.course.track_alpha()` (the seed's circle): a track whose
+    gates and start are Track Alpha's (`is_track_alpha`, the built-in file among them) gets that
+    course's float32 numbers exactly, so every way of naming the benchmark races one course.
+    """
     pos, yaw, size = track.race_gates()
+    start_pos, start_yaw = track.start_pos, math.radians(track.start_yaw_deg)
     n = len(yaw)
     if n > max_gates:
         raise TrackError(f"{track.source}: {n} gates in the race ({len(track.gates)} x {track.laps} laps); "
                          f"this run holds at most {max_gates}")
+    if is_track_alpha(track):
+        alpha = track_alpha()
+        pos, yaw, size = (np.asarray(x)[:n] for x in (alpha.pos, alpha.yaw, alpha.size))
+        start_pos, start_yaw = np.asarray(alpha.start_pos), np.asarray(alpha.start_yaw)
     pad = max_gates - n
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return _finish_jit(f32(np.pad(pos, ((0, pad), (0, 0)))), f32(np.pad(yaw, (0, pad))),
-                   f32(np.pad(size, (0, pad), constant_values=1.0)), n,
-                   f32(track.start_pos), f32(math.radians(track.start_yaw_deg)))
+                       f32(np.pad(size, (0, pad), constant_values=1.0)), n, f32(start_pos), f32(start_yaw))
+
+
+def is_track_alpha(track: Track, tol_m: float = 1e-5) -> bool:
+    """Whether `track` is Track Alpha (one lap of its gates and start, within `tol_m` and 1e-6 rad)."""
+    alpha = track_alpha()
+    n = int(alpha.n_gates)
+    if track.laps != 1 or len(track.gates) != n:
+        return False
+    pos, yaw, size = track.race_gates()
+    turn = lambda a, b: np.abs(np.angle(np.exp(1j * (np.asarray(a, float) - np.asarray(b, float)))))  # noqa: E731
+    return bool(np.all(np.abs(pos - np.asarray(alpha.pos)[:n]) <= tol_m)
+                and np.all(np.abs(size - np.asarray(alpha.size)[:n]) <= tol_m)
+                and np.all(np.abs(np.subtract(track.start_pos, np.asarray(alpha.start_pos))) <= tol_m)
+                and np.all(turn(yaw, np.asarray(alpha.yaw)[:n]) <= 1e-6)
+                and turn(math.radians(track.start_yaw_deg), float(alpha.start_yaw)) <= 1e-6)
+
+
+def track_hash(track: Track) -> str:
+    """A short sha256 of what defines the race (gates, start, laps; not the name or noise)."""
+    spec = {"gates": [dataclasses.astuple(g) for g in track.gates], "start": list(track.start_pos),
+            "start_yaw_deg": track.start_yaw_deg, "laps": track.laps}
+    text = json.dumps(spec, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def track_stage(track: Track, base: StageConfig, noise: TrackNoise | None = None) -> StageConfig:
+    """A curriculum stage that races `track` (layout "track"): `base`'s promotion, smoothing and
+    reward settings and dynamics randomization, the race's gate count, and the track's per-reset
+    noise (or `noise`).
+
+    The env that runs it must be built with the track (`make_env(..., track=track)`); the stage's
+    own layout numbers (spacing, height, gate_size) are unused by that layout."""
+    fields = (track.noise if noise is None else noise).as_stage_fields()
+    return dataclasses.replace(base, n_gates=track.n_race_gates, layout="track", **fields)
 
 
 # -- reading ---------------------------------------------------------------------------------
