@@ -190,6 +190,12 @@ def track_stage(track: Track, base: StageConfig, noise: TrackNoise | None = None
     return dataclasses.replace(base, n_gates=track.n_race_gates, layout="track", **fields)
 
 
+def with_track_stage(stages: tuple[StageConfig, ...], track: Track) -> tuple[StageConfig, ...]:
+    """A curriculum that ends on `track`: `stages`, then a stage racing it with its per-reset noise
+    (promotion, smoothing and reward settings of the last of `stages`)."""
+    return tuple(stages) + (track_stage(track, stages[-1]),)
+
+
 # -- reading ---------------------------------------------------------------------------------
 
 def load_track(name_or_path: str | pathlib.Path) -> Track:

@@ -3,6 +3,7 @@
     python -m icarus_jax.eval runs/my_run                 # a run directory or a checkpoint
     python -m icarus_jax.eval --pretrained                # the policy shipped in the package
     python -m icarus_jax.eval --pilot scripted --plot out/alpha.png --video out/alpha.mp4
+    python -m icarus_jax.eval runs/my_run --track figure8 --laps 3   # any track: built-in or a file
 
 Prints the KPI table and grade. Bad input gets one line on stderr and exit status 2. Checkpoints
 load through `icarus_jax.checkpoint.load_policy(path) -> (policy_fn, params, meta)`, imported only
@@ -49,8 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="track_alpha (the benchmark), random (held-out 10-gate courses of the last stage, "
                    "seeds 10000 + i) or random_max (the same courses with the last stage's dynamics "
                    "randomization and wind at their maximum)")
+    p.add_argument("--track", metavar="NAME_OR_FILE", default=None,
+                   help="race a track instead: a built-in (track_alpha, figure8, split_s, slalom_tight) or a "
+                   ".toml/.json track file; not the benchmark unless it is Track Alpha")
+    p.add_argument("--laps", type=int, default=None, help="with --track: race it N times (default: the file's)")
     p.add_argument("--max-steps", type=int, default=None,
-                   help="control steps per episode (default 2000; fewer is not the benchmark)")
+                   help="control steps per episode (default 2000, on a track 2000 per 10 race gates; "
+                   "fewer is not the benchmark)")
     p.add_argument("--json", metavar="PATH", help="write the versioned results JSON here")
     p.add_argument("--trajectories", metavar="PATH",
                    help="write every episode's positions per step, gates and outcomes (.npz)")
@@ -69,6 +75,12 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CliError("give exactly one of RUN_OR_CHECKPOINT, --pilot scripted or --pretrained")
     if args.episodes is not None and args.episodes < 1:
         raise CliError(f"--episodes {args.episodes}: must be >= 1")
+    if args.track is not None and args.course != "track_alpha":
+        raise CliError(f"--track and --course {args.course}: give one course")
+    if args.laps is not None and args.track is None:
+        raise CliError("--laps needs --track")
+    if args.laps is not None and args.laps < 1:
+        raise CliError(f"--laps {args.laps}: must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:
         raise CliError(f"--max-steps {args.max_steps}: must be >= 1")
     if args.target is not None and not os.path.exists(args.target):
@@ -134,12 +146,20 @@ def _run(args: argparse.Namespace) -> int:
     configure_headless_gl()
     configure()  # compilation cache, quiet MJX import (after the GL choice: it imports mujoco)
 
+    from icarus_jax.envs.tracks import TrackError, load_track
     from icarus_jax.eval import harness, report
     from icarus_jax.eval.rollout import evaluate
 
+    course: Any = args.course
+    if args.track is not None:
+        try:
+            track = load_track(args.track)
+            course = track if args.laps is None else track.with_laps(args.laps)
+        except TrackError as err:
+            raise CliError(str(err)) from None
     if args.pilot == "scripted":
         from icarus_jax.eval.pilot import as_arrays, gains_for_course, scripted_policy
-        gains = gains_for_course(args.course)
+        gains = gains_for_course(course)
         policy_fn, params, checkpoint = scripted_policy, as_arrays(gains), None
         config: Any = {"policy": "scripted_pilot", "gains": dataclasses.asdict(gains)}
         label, action_mode = "scripted pilot", "ctbr"
@@ -155,8 +175,8 @@ def _run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         result = evaluate(
-            policy_fn, params, episodes=args.episodes or harness.N_EPISODES_DEFAULT, course=args.course,
-            max_steps=args.max_steps or harness.MAX_STEPS, action_mode=action_mode, trajectories=record)
+            policy_fn, params, episodes=args.episodes or harness.N_EPISODES_DEFAULT, course=course,
+            max_steps=args.max_steps, action_mode=action_mode, trajectories=record)
     except ValueError as err:
         raise CliError(str(err)) from err
     wall = time.perf_counter() - t0

@@ -29,6 +29,12 @@ Held-out course families for generalization (`--course NAME`):
   at the stage's 3 m/s limit in the ordinary draw's direction, gusts on top, the sum capped at the
   limit as in every episode.
 
+Any other race track (`--track NAME_OR_FILE`, an `envs.tracks.Track`) is evaluated the same way:
+its gates fixed, the start, heading and wind varied per seed as on Track Alpha (seeds 42 + i),
+2000 steps per 10 race gates, the same KPIs and grades, marked `benchmark: false` with the track's
+name and hash. A track that is Track Alpha (the built-in file, or any with its gates) is the
+benchmark itself: one definition, `envs.course.track_alpha()`.
+
 Training draws its courses from split PRNG keys, never from these integer seeds; checkpoint
 selection uses its own seeds (`icarus_jax.eval.selection`), disjoint from both families.
 """
@@ -51,6 +57,7 @@ from icarus_jax.envs.course import (
 from icarus_jax.envs.drone import DroneParams, DynamicsScale
 from icarus_jax.envs.env import RacingEnv
 from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig
+from icarus_jax.envs.tracks import Track, TrackNoise, is_track_alpha, load_track, track_hash, track_stage
 
 HARNESS_VERSION = "1.0"
 N_EPISODES_DEFAULT = 100
@@ -77,20 +84,78 @@ TRACK_ALPHA_STAGE = StageConfig(
     gate_time_budget_target=float(GATE_TIME_BUDGET_STEPS),
 )
 RANDOM_COURSE_STAGE = DEFAULT_STAGES[-1]
+# Any other track is evaluated with Track Alpha's per-seed randomization (its gates fixed).
+TRACK_EVAL_NOISE = TrackNoise(start_m=TRACK_ALPHA_STAGE.start_noise_m,
+                              heading_deg=TRACK_ALPHA_STAGE.heading_noise_deg,
+                              wind_mps=TRACK_ALPHA_STAGE.wind_max_mps)
+
+EvalCourse = str | Track  # a course family of COURSES, or a race track
 
 
-def course_stage(course: str) -> StageConfig:
+def resolve_course(course: EvalCourse) -> EvalCourse:
+    """A family name (checked), or a Track; a track that is Track Alpha becomes "track_alpha"."""
+    if isinstance(course, Track):
+        return "track_alpha" if is_track_alpha(course) else course
+    if course not in COURSES:
+        raise ValueError(f"course={course!r}: must be one of {', '.join(COURSES)}")
+    return course
+
+
+def course_name(course: EvalCourse) -> str:
+    return course.name if isinstance(course, Track) else course
+
+
+def course_stage(course: EvalCourse) -> StageConfig:
     """The single stage an evaluation env is built from."""
+    course = resolve_course(course)
+    if isinstance(course, Track):
+        return track_stage(course, TRACK_ALPHA_STAGE, TRACK_EVAL_NOISE)
     if course == "track_alpha":
         return TRACK_ALPHA_STAGE
-    if course in ("random", "random_max"):
-        return RANDOM_COURSE_STAGE
-    raise ValueError(f"course={course!r}: must be one of {', '.join(COURSES)}")
+    return RANDOM_COURSE_STAGE
 
 
-def default_seed_base(course: str) -> int:
-    course_stage(course)  # validates the name
-    return SEED_BASE if course == "track_alpha" else RANDOM_SEED_BASE
+def default_seed_base(course: EvalCourse) -> int:
+    course = resolve_course(course)
+    return RANDOM_SEED_BASE if course in ("random", "random_max") else SEED_BASE
+
+
+def default_max_steps(course: EvalCourse) -> int:
+    """2000 control steps (40 s) per 10 gates of the race: Track Alpha's 2000, longer races more."""
+    course = resolve_course(course)
+    if isinstance(course, Track):
+        return MAX_STEPS * -(-course.n_race_gates // N_GATES)
+    return MAX_STEPS
+
+
+def course_track(course: EvalCourse) -> Track | None:
+    """The race track of an evaluation course (Track Alpha's built-in file for the benchmark)."""
+    course = resolve_course(course)
+    if isinstance(course, Track):
+        return course
+    return load_track("track_alpha") if course == "track_alpha" else None
+
+
+def track_info(course: EvalCourse) -> dict[str, Any] | None:
+    """What the results JSON says about a track course (None for the random families)."""
+    track = course_track(course)
+    if track is None:
+        return None
+    return {"name": track.name, "hash": track_hash(track), "laps": track.laps,
+            "gates_per_lap": len(track.gates), "source": track.source}
+
+
+@functools.lru_cache(maxsize=32)
+def lap_bound(course: EvalCourse, drone: DroneParams = DroneParams()) -> dict[str, Any] | None:
+    """The point-mass lap-time bound (eval/bounds.py) of a track course; None for the random families.
+
+    Computed once per track and process (~1 s for 10 gates, ~7 s for 32)."""
+    track = course_track(course)
+    if track is None:
+        return None
+    from icarus_jax.eval.bounds import race_bound
+    bound = race_bound(track, drone)
+    return {"race_s": bound["race_s"], "lap_s": bound["lap_s"], "through": bound["through"]}
 
 
 class MaxRandomizationEnv(RacingEnv):
@@ -119,20 +184,26 @@ class MaxRandomizationEnv(RacingEnv):
 
 
 @functools.lru_cache(maxsize=8)
-def make_eval_env(course: str = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
+def make_eval_env(course: EvalCourse = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
                   drone: DroneParams = DroneParams()) -> RacingEnv:
     """The evaluation env: one stage, one episode per env (the rollout freezes finished ones)."""
+    course = resolve_course(course)
     env_class = MaxRandomizationEnv if course == "random_max" else RacingEnv
+    track = course if isinstance(course, Track) else None
     return env_class(stages=(course_stage(course),), action_mode=action_mode,
-                     max_episode_steps=max_steps, drone=drone)
+                     max_episode_steps=max_steps, drone=drone, track=track)
 
 
-def harness_hash(course: str = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
+def harness_hash(course: EvalCourse = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
                  drone: DroneParams = DroneParams()) -> str:
-    """A short hash of everything that defines the benchmark (stage, limits, drone, version)."""
-    spec = {"version": HARNESS_VERSION, "course": course, "max_steps": max_steps,
+    """A short hash of everything that defines the benchmark (stage, limits, drone, version; a
+    track's gates through its hash). Track Alpha's is unchanged since harness 1.0."""
+    course = resolve_course(course)
+    spec = {"version": HARNESS_VERSION, "course": course_name(course), "max_steps": max_steps,
             "action_mode": action_mode, "stage": dataclasses.asdict(course_stage(course)),
             "drone": dataclasses.asdict(drone)}
+    if isinstance(course, Track):
+        spec["track"] = track_hash(course)
     return _hash_json(spec)
 
 

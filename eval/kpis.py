@@ -14,9 +14,11 @@ from typing import Any
 import numpy as np
 
 from icarus_jax.envs.course import below_floor
-from icarus_jax.envs.drone import MAX_GATES, DroneParams
+from icarus_jax.envs.drone import DroneParams
 from icarus_jax.eval.grade import grade as grade_of
-from icarus_jax.eval.harness import MAX_STEPS, N_EPISODES_DEFAULT, SEED_BASE, harness_hash
+from icarus_jax.eval.harness import (
+    MAX_STEPS, N_EPISODES_DEFAULT, SEED_BASE, EvalCourse, course_name, course_track, harness_hash, lap_bound,
+    resolve_course, track_info)
 from icarus_jax.eval.report import results_dict  # report needs EvalResult only for type hints
 
 
@@ -42,6 +44,8 @@ class EvalResult(Mapping):
     timing: dict[str, float]  # compile_s (0 when already compiled), run_s
     trajectories: np.ndarray | None = None
     action_mode: str = "ctbr"
+    track: dict[str, Any] | None = None  # name, hash, laps, gates per lap of a track course
+    course_spec: Any = None  # what was evaluated: a family name or an envs.tracks.Track
 
     @functools.cached_property
     def document(self) -> dict[str, Any]:
@@ -63,9 +67,14 @@ class EvalResult(Mapping):
         return None if self.trajectories is None else self.trajectories[..., :3]
 
 
-def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max_steps: int,
+def summarize(raw: Mapping[str, np.ndarray], *, course: EvalCourse, seed_base: int, max_steps: int,
               dt_s: float, timing: dict[str, float], action_mode: str = "ctbr") -> EvalResult:
-    """Per-episode outcomes and the KPIs from the rollout's raw arrays (host side, float64)."""
+    """Per-episode outcomes and the KPIs from the rollout's raw arrays (host side, float64).
+
+    On a track: per-lap times (a lap ends at its last gate; lap 1 includes the start from rest),
+    `mean_lap_time_s` the mean lap (race time / laps), and the lap-time bound beside them."""
+    course = resolve_course(course)
+    track = course_track(course)
     completed = np.asarray(raw["completed"], bool)
     crashed = np.asarray(raw["crashed"], bool) & ~completed
     timed_out = ~completed & ~crashed
@@ -73,13 +82,23 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max
     n_gates_ep = np.asarray(raw["n_gates"], np.int64)
     gates_reached = np.asarray(raw["gates_reached"], np.int64)
     gate_step = np.asarray(raw["gate_step"], np.int64)
-    slots = np.arange(MAX_GATES)
+    slots = np.arange(gate_step.shape[1])
     passed = (gate_step >= 0) & (slots[None] < n_gates_ep[:, None])
     gate_speed = np.where(passed, np.asarray(raw["gate_speed"], np.float64), np.nan)
     # Times are whole control steps; rounding drops float64 noise such as 2.2800000000000002.
     gate_time = np.where(passed, np.round(gate_step * dt_s, 6), np.nan)
-    last = np.clip(n_gates_ep - 1, 0, MAX_GATES - 1)
-    lap_time = np.where(completed, np.round(gate_step[np.arange(n_eps), last] * dt_s, 6), np.nan)
+    laps = track.laps if track is not None else 1
+    per_lap = np.maximum(n_gates_ep // laps, 1)
+    # the step each lap ends (its last gate), -1 before it: (E, laps)
+    lap_end = np.stack([np.where(n_gates_ep >= per_lap * (k + 1),
+                                 gate_step[np.arange(n_eps), np.clip(per_lap * (k + 1) - 1, 0, len(slots) - 1)], -1)
+                        for k in range(laps)], -1)
+    lap_done = lap_end >= 0
+    lap_times = np.where(lap_done, np.round(np.diff(np.concatenate([np.zeros((n_eps, 1)), lap_end], -1), axis=-1)
+                                            * dt_s, 6), np.nan)
+    lap_times = np.where(np.cumprod(lap_done, -1) > 0, lap_times, np.nan)
+    race_time = np.where(completed, np.round(lap_end[:, -1] * dt_s, 6), np.nan)
+    lap_time = race_time if laps == 1 else np.round(race_time / laps, 6)
 
     final_pos = np.asarray(raw["final_pos"], np.float64)
     out_of_bounds = np.any(final_pos < raw["bounds_lo"], -1) | np.any(final_pos > raw["bounds_hi"], -1)
@@ -100,7 +119,8 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max
         "crash_rate": crash_rate,
         "timeout_rate": float(np.count_nonzero(timed_out)) / n_eps,
         "mean_lap_time_s": float(np.mean(lap_time[completed])) if completed.any() else None,
-        "best_lap_time_s": float(np.min(lap_time[completed])) if completed.any() else None,
+        "best_lap_time_s": (float(np.min(lap_times[completed] if laps > 1 else lap_time[completed]))
+                            if completed.any() else None),
         "max_gate_speed_mps": float(np.nanmax(gate_speed)) if any_passage else None,
         "mean_gate_speed_mps": float(np.nanmean(gate_speed)) if any_passage else None,
         "mean_gates_reached": float(np.mean(gates_reached)),
@@ -111,10 +131,21 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max
         "benchmark": course == "track_alpha" and max_steps == MAX_STEPS and seed_base == SEED_BASE
         and n_eps == N_EPISODES_DEFAULT,
     }
+    bound = lap_bound(course)
+    if bound is not None:
+        kpis["lap_time_bound_s"] = bound["race_s"] / laps  # the point-mass bound (eval/bounds.py)
+    if laps > 1:
+        with np.errstate(all="ignore"):
+            kpis["laps"] = laps
+            kpis["mean_race_time_s"] = float(np.mean(race_time[completed])) if completed.any() else None
+            kpis["mean_lap_times_s"] = [_nanstat(np.nanmean, lap_times[completed, k]) if completed.any() else None
+                                        for k in range(laps)]
+            kpis["race_time_bound_s"] = bound["race_s"]
+            kpis["lap_times_bound_s"] = bound["lap_s"]
     episodes = {
         "seed": seed_base + np.arange(n_eps), "completed": completed, "crashed": crashed,
         "timed_out": timed_out, "crash_cause": crash_cause, "gates_reached": gates_reached,
-        "lap_time_s": lap_time, "episode_time_s": np.round(np.asarray(raw["steps"]) * dt_s, 6),
+        "lap_time_s": lap_time, "lap_times_s": lap_times, "episode_time_s": np.round(np.asarray(raw["steps"]) * dt_s, 6),
         "steps": np.asarray(raw["steps"], np.int64), "gate_speed_mps": gate_speed,
         "gate_time_s": gate_time, "jerk_mean": np.asarray(raw["jerk_mean"], np.float64),
         "jerk_max": np.asarray(raw["jerk_max"], np.float64),
@@ -125,9 +156,10 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: str, seed_base: int, max
     }
     return EvalResult(
         kpis=kpis, per_gate={"reach_rate": reach, "mean_speed_mps": mean_speed, "max_speed_mps": max_speed},
-        episodes=episodes, course=course, n_episodes=n_eps, seed_base=seed_base, max_steps=max_steps,
+        episodes=episodes, course=course_name(course), n_episodes=n_eps, seed_base=seed_base, max_steps=max_steps,
         dt_s=float(dt_s), harness_hash=harness_hash(course, max_steps, action_mode), timing=dict(timing),
-        trajectories=None if "qpos" not in raw else np.asarray(raw["qpos"]), action_mode=action_mode)
+        trajectories=None if "qpos" not in raw else np.asarray(raw["qpos"]), action_mode=action_mode,
+        track=track_info(course) if not isinstance(course, str) else None, course_spec=course)
 
 
 def _nanstat(fn, x: np.ndarray) -> float:

@@ -44,6 +44,8 @@ class PilotGains:
     k_att_per_s: float = 12.0  # tilt error (rad) -> roll/pitch rate (rad/s)
     k_yaw_per_s: float = 2.0  # heading error (rad) -> yaw rate (rad/s)
     recover_m: float = 2.0  # past the plane but missed: aim this far before the gate to come round
+    approach_frac: float = 0.0  # aim this fraction of the distance to the plane back along the gate's
+    # axis, so a drone off to the side curves onto the axis and crosses square (0: at the gate)
     ema_compensation: float = 1.0  # 1 undoes the env's EMA (alpha 0.5) exactly, 0 ignores it
     ema_alpha: float = 0.5  # the env's action smoothing coefficient
 
@@ -80,8 +82,10 @@ def scripted_policy(params: PilotGains | None, obs: jax.Array) -> jax.Array:
     # 1. guidance: aim beyond gate 1; near its plane slide the aim toward gate 2's. A drone past
     # the plane has missed the gate: aim before it to come round to the approach side.
     missed = local[0] > 0.0
-    aim1 = gate1 + jnp.where(missed, -p.recover_m, p.aim_beyond_m) * normal1
-    aim2 = gate2 + p.aim_beyond_m * normal2
+    before1 = jnp.maximum(-local[0], 0.0)  # distance to gate 1's plane, m
+    before2 = jnp.maximum(jnp.dot(gate2, normal2), 0.0)  # ... and to gate 2's
+    aim1 = gate1 + jnp.where(missed, -p.recover_m, p.aim_beyond_m - p.approach_frac * before1) * normal1
+    aim2 = gate2 + (p.aim_beyond_m - p.approach_frac * before2) * normal2
     near = jnp.clip(1.0 + local[0] / p.lookahead_m, 0.0, 1.0) * has_gate2 * ~missed  # 1 at the plane
     aim = aim1 + p.lookahead_blend * near * (aim2 - aim1)
     vel_target = p.cruise_speed_mps * _unit(aim)
@@ -118,12 +122,21 @@ def scripted_policy(params: PilotGains | None, obs: jax.Array) -> jax.Array:
 # Tuned on Track Alpha (100 seeds: all complete, lap ~4.5 s, peak gate speed ~12 m/s), and a
 # slower variant for the random courses of the last curriculum stage (sharper turns, 3 m/s wind,
 # +-10% dynamics), where 12 m/s hits frames: ~98% complete at 7 m/s on the held-out seeds.
+# Other tracks (sharp turns of 90 degrees and more between gates 5 m apart, 2 m climbs, 0.8 m
+# gates) need the approach along each gate's axis and less lookahead: with them every built-in
+# track completes on 100 seeds at 10 m/s (the README's table; 8-10 m/s all complete on 50 seeds,
+# 12 m/s crashes on figure8).
 TRACK_ALPHA_GAINS = PilotGains()
 RANDOM_COURSE_GAINS = PilotGains(cruise_speed_mps=7.0)
+TRACK_GAINS = PilotGains(cruise_speed_mps=10.0, approach_frac=0.6, lookahead_blend=0.3)
 
 
-def gains_for_course(course: str) -> PilotGains:
-    """The pilot's gains for an evaluation course family ("track_alpha", "random", "random_max")."""
+def gains_for_course(course) -> PilotGains:
+    """The pilot's gains for an evaluation course: a family ("track_alpha", "random", "random_max")
+    or an `envs.tracks.Track` (Track Alpha's gains when it is Track Alpha)."""
+    from icarus_jax.envs.tracks import Track, is_track_alpha
+    if isinstance(course, Track):
+        return TRACK_ALPHA_GAINS if is_track_alpha(course) else TRACK_GAINS
     return RANDOM_COURSE_GAINS if course in ("random", "random_max") else TRACK_ALPHA_GAINS
 
 

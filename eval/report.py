@@ -45,11 +45,13 @@ def results_dict(result: EvalResult, checkpoint: str | os.PathLike | None = None
                  config: Any = None) -> dict[str, Any]:
     """The versioned results document (what `write_results` writes)."""
     ep = result.episodes
+    multi_lap = ep["lap_times_s"].shape[1] > 1
     per_episode = [
         {"episode": i, "seed": ep["seed"][i], "completed": ep["completed"][i],
          "crashed": ep["crashed"][i], "timed_out": ep["timed_out"][i],
          "crash_cause": ep["crash_cause"][i] or None, "gates_reached": ep["gates_reached"][i],
-         "lap_time_s": ep["lap_time_s"][i], "episode_time_s": ep["episode_time_s"][i],
+         "lap_time_s": ep["lap_time_s"][i], **({"lap_times_s": ep["lap_times_s"][i]} if multi_lap else {}),
+         "episode_time_s": ep["episode_time_s"][i],
          "gate_speed_mps": ep["gate_speed_mps"][i][: ep["n_gates"][i]],
          "gate_time_s": ep["gate_time_s"][i][: ep["n_gates"][i]],
          "jerk_mean": ep["jerk_mean"][i], "jerk_max": ep["jerk_max"][i]}
@@ -71,7 +73,8 @@ def results_dict(result: EvalResult, checkpoint: str | os.PathLike | None = None
         "eval": {"course": result.course, "episodes": result.n_episodes, "seed_base": result.seed_base,
                  "max_steps": result.max_steps, "dt_s": result.dt_s, "deterministic": True,
                  "action_mode": result.action_mode,
-                 "stage": dataclasses.asdict(course_stage(result.course))},
+                 "stage": dataclasses.asdict(course_stage(result.course_spec or result.course)),
+                 **({"track": result.track} if result.track is not None else {})},
         "kpis": result.kpis,
         "timing": result.timing,
         "per_gate": per_gate,
@@ -148,13 +151,24 @@ def kpi_table(result: EvalResult) -> str:
         ("timeout rate", f"{k['timeout_rate']:.1%}"),
         ("mean lap time", num(k["mean_lap_time_s"], ".2f", " s")),
         ("best lap time", num(k["best_lap_time_s"], ".2f", " s")),
+        *([("lap time bound", num(k["lap_time_bound_s"], ".2f", " s (point mass at the drone's thrust limit)"))]
+          if "lap_time_bound_s" in k else []),
+        *([("laps (mean)", " ".join(num(t, ".2f", " s") for t in k["mean_lap_times_s"])
+            + f", race {num(k['mean_race_time_s'], '.2f', ' s')}"),
+           ("laps (bound)", " ".join(num(t, ".2f", " s") for t in k["lap_times_bound_s"])
+            + f", race {num(k['race_time_bound_s'], '.2f', ' s')}")] if k.get("laps", 1) > 1 else []),
         ("max gate speed", num(k["max_gate_speed_mps"], ".2f", " m/s")),
         ("mean gates reached", f"{k['mean_gates_reached']:.2f}"),
         ("mean / max jerk", f"{k['mean_jerk']:.4f} / {k['max_jerk']:.4f}"),
         ("per-gate reach", " ".join(f"{r:.0%}" for r in result.per_gate["reach_rate"])),
         ("grade", k["grade"]),
     ]
-    if not k["benchmark"]:
+    if result.track is not None:
+        t = result.track
+        rows.insert(1, ("track", f"{t['name']} ({t['gates_per_lap']} gates x {t['laps']} laps, hash {t['hash']}, "
+                                 f"{t['source']})"))
+        rows.append(("note", "not the benchmark: a track other than Track Alpha"))
+    elif not k["benchmark"]:
         rows.append(("note", "not the full benchmark (100 Track Alpha seeds from 42, 2000 steps)"))
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)

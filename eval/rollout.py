@@ -19,7 +19,8 @@ import jax.numpy as jnp
 
 from icarus_jax.envs.env import RacingEnv
 from icarus_jax.envs.wrappers import FreezeOnDone
-from icarus_jax.eval.harness import MAX_STEPS, N_EPISODES_DEFAULT, PolicyFn, default_seed_base, make_eval_env
+from icarus_jax.eval.harness import (
+    N_EPISODES_DEFAULT, EvalCourse, PolicyFn, default_max_steps, default_seed_base, make_eval_env, resolve_course)
 from icarus_jax.eval.kpis import EvalResult, summarize
 
 COMPILED_CACHE_SIZE = 16  # compiled evaluators kept (each holds an XLA executable)
@@ -68,7 +69,7 @@ def params_signature(params: Any) -> tuple:
 
 
 @functools.lru_cache(maxsize=COMPILED_CACHE_SIZE)
-def _compile(policy_fn: PolicyFn, signature: tuple, n_episodes: int, course: str, max_steps: int,
+def _compile(policy_fn: PolicyFn, signature: tuple, n_episodes: int, course: EvalCourse, max_steps: int,
              action_mode: str, record: bool) -> tuple[Any, float]:
     treedef, leaves = signature
     abstract = jax.tree_util.tree_unflatten(
@@ -80,7 +81,7 @@ def _compile(policy_fn: PolicyFn, signature: tuple, n_episodes: int, course: str
     return compiled, time.perf_counter() - t0
 
 
-def compiled_rollout(policy_fn: PolicyFn, params: Any, n_episodes: int, course: str, max_steps: int,
+def compiled_rollout(policy_fn: PolicyFn, params: Any, n_episodes: int, course: EvalCourse, max_steps: int,
                      action_mode: str, record: bool) -> tuple[Any, float]:
     """The compiled evaluator for this policy and shapes, compiling on first use; (fn, compile_s),
     compile_s 0 when it came from the cache."""
@@ -96,7 +97,7 @@ def compiled_count() -> int:
 
 
 def evaluate(policy_fn: PolicyFn, params: Any = None, *, episodes: int = N_EPISODES_DEFAULT,
-             course: str = "track_alpha", max_steps: int = MAX_STEPS, seed_base: int | None = None,
+             course: EvalCourse = "track_alpha", max_steps: int | None = None, seed_base: int | None = None,
              action_mode: str = "ctbr", trajectories: bool = False) -> EvalResult:
     """Score a deterministic policy: all episodes in one compiled, vmapped rollout.
 
@@ -104,8 +105,11 @@ def evaluate(policy_fn: PolicyFn, params: Any = None, *, episodes: int = N_EPISO
     be deterministic (the policy's mean action). `params` is passed into the compiled call as an
     argument, so scoring a new checkpoint of the same shapes does not recompile. `max_steps`
     shorter than 2000 is for tests and quick looks: it is no longer the benchmark (the KPIs say so
-    in `benchmark`). `action_mode` must match the policy's ("ctbr" or "motors").
+    in `benchmark`). `action_mode` must match the policy's ("ctbr" or "motors"). `course` is a
+    family of harness.COURSES or an `envs.tracks.Track` (default max_steps: `default_max_steps`).
     """
+    course = resolve_course(course)
+    max_steps = default_max_steps(course) if max_steps is None else int(max_steps)
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: must be >= 1")
     if max_steps < 1:

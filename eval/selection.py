@@ -32,26 +32,32 @@ from icarus_jax.eval.grade import grade as grade_of
 from icarus_jax.eval.grade import rank_key
 
 VALIDATION_SEED_BASE = {"track_alpha": 100_000, "random": 200_000}
+TRACK_VALIDATION_SEED_BASE = VALIDATION_SEED_BASE["track_alpha"]  # a run trained for a track: its seeds
 SELECTION_RULE = ("eval.grade.rank_key of the pooled validation KPIs: the grade and completion rate "
-                  "of all validation episodes together, then the mean lap time on the Track Alpha "
-                  "validation seeds")
+                  "of all validation episodes together, then the mean lap time on the first set "
+                  "(Track Alpha's validation seeds, or the run's track's)")
 
 
 @dataclasses.dataclass(frozen=True)
 class EpisodeSet:
-    """Episodes `seed_base + i`, i < episodes, on one course family of the harness."""
+    """Episodes `seed_base + i`, i < episodes, on one course family of the harness or a track."""
 
-    course: str
+    course: harness.EvalCourse
     seed_base: int
     episodes: int
 
     def describe(self) -> dict[str, Any]:
-        return {"course": self.course, "seed_base": self.seed_base, "episodes": self.episodes,
-                "seeds": f"{self.seed_base}..{self.seed_base + self.episodes - 1}"}
+        track = harness.track_info(self.course) if not isinstance(self.course, str) else None
+        return {"course": harness.course_name(self.course), "seed_base": self.seed_base,
+                "episodes": self.episodes, "seeds": f"{self.seed_base}..{self.seed_base + self.episodes - 1}",
+                **({"track": track} if track else {})}
 
 
-def validation_sets(episodes: int) -> tuple[EpisodeSet, ...]:
-    """The validation sets of `episodes` episodes each: Track Alpha first, then random courses."""
+def validation_sets(episodes: int, track: harness.EvalCourse | None = None) -> tuple[EpisodeSet, ...]:
+    """The validation sets of `episodes` episodes each: Track Alpha first, then random courses; for
+    a run trained for a track (other than Track Alpha), that track's validation seeds alone."""
+    if track is not None and harness.resolve_course(track) != "track_alpha":
+        return (EpisodeSet(harness.resolve_course(track), TRACK_VALIDATION_SEED_BASE, episodes),)
     return tuple(EpisodeSet(course, base, episodes) for course, base in VALIDATION_SEED_BASE.items())
 
 
@@ -62,10 +68,10 @@ def pooled_kpis(results: Sequence[EvalResult]) -> dict[str, Any]:
     n = sum(r.n_episodes for r in results)
     completed = sum(int(np.count_nonzero(r.episodes["completed"])) for r in results)
     crashed = sum(int(np.count_nonzero(r.episodes["crashed"])) for r in results)
-    alpha = [r for r in results if r.course == "track_alpha"]
+    laps = [r for r in results if r.course != "random"][:1]  # Track Alpha's set, or the run's track's
     completion, crash = completed / n, crashed / n
     return {"completion_rate": completion, "crash_rate": crash, "timeout_rate": (n - completed - crashed) / n,
-            "mean_lap_time_s": alpha[0].kpis["mean_lap_time_s"] if alpha else None,
+            "mean_lap_time_s": laps[0].kpis["mean_lap_time_s"] if laps else None,
             "grade": grade_of(completion, crash), "episodes": n}
 
 

@@ -35,6 +35,7 @@ class TrainConfig:
     num_envs: int = 8192
     action_mode: str = "ctbr"  # "ctbr" (collective thrust + body rates) or "motors"
     stages: str = "default"  # named stage set (envs.stages)
+    track: str = ""  # a built-in track name or track file: a final stage on it after the stages
     max_episode_steps: int = 1000  # control steps (50 Hz)
     # curriculum decision (each stage's threshold and window: envs.stages)
     promotion_check: str = "iteration"  # "iteration": one test per iteration; "step": every env step
@@ -92,6 +93,12 @@ class TrainConfig:
         need(self.action_mode in ("ctbr", "motors"), "action_mode", "'ctbr' or 'motors'")
         from icarus_jax.envs.stages import STAGE_SETS
         need(self.stages in STAGE_SETS, "stages", f"one of {sorted(STAGE_SETS)}")
+        if self.track:  # the file's own checks (envs/tracks.py), reported as one config line
+            from icarus_jax.envs.tracks import TrackError, load_track
+            try:
+                load_track(self.track)
+            except TrackError as err:
+                raise ConfigError(f"track={self.track!r}: {err}") from None
         need(self.max_episode_steps >= 1, "max_episode_steps", ">= 1")
         need(self.promotion_check in ("iteration", "step"), "promotion_check", "'iteration' or 'step'")
         need(0 <= self.promotion_window_per_env <= 64, "promotion_window_per_env", "in [0, 64]")
@@ -155,6 +162,7 @@ RESUME_FIXED = {
     "num_envs": "it sets the env batch's shape in the training state",
     "action_mode": "it changes what the policy's outputs mean",
     "stages": "the curriculum state belongs to its stage set",
+    "track": "the curriculum state belongs to its stage set, the track's stage last",
     "unroll_length": "it sets the rollout's shape and the env steps per iteration",
     "num_minibatches": "it sets the minibatch shapes and the learning-rate schedule's step count",
     "lr_schedule": "it changes the optimizer state's structure",

@@ -4,6 +4,7 @@ fed through the env's own gate-passage checks."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -15,7 +16,7 @@ import pytest
 from icarus_jax.envs.course import course_events, track_alpha
 from icarus_jax.envs.drone import MAX_GATES
 from icarus_jax.envs.tracks import (
-    BUILTIN_TRACKS, MAX_RACE_GATES, TrackError, load_track, parse_track, to_course)
+    BUILTIN_TRACKS, MAX_RACE_GATES, TrackError, is_track_alpha, load_track, parse_track, to_course, track_stage)
 
 RADIUS_M = 0.12  # the drone's collision radius
 
@@ -194,6 +195,30 @@ def test_to_course_pads_and_parks():
     np.testing.assert_allclose(np.asarray(course.bounds_hi), [12.0, 8.0, 9.0], atol=1e-5)
 
 
+def test_track_alpha_is_defined_once():
+    # envs.course.track_alpha() is the one definition: the built-in file races its exact float32
+    # numbers, and the harness's benchmark env draws exactly its gates (only the start varies).
+    from icarus_jax.eval import harness
+    seed = track_alpha()
+    ours = to_course(load_track("track_alpha"))
+    for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(seed)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert harness.resolve_course(load_track("track_alpha")) == "track_alpha"
+    assert harness.harness_hash(load_track("track_alpha")) == harness.harness_hash("track_alpha")
+    env = harness.make_eval_env("track_alpha")
+    drawn = jax.jit(lambda key: env.start(key, 0))(jax.random.PRNGKey(42)).race.course
+    for field in ("pos", "yaw", "size", "n_gates"):
+        np.testing.assert_array_equal(np.asarray(getattr(drawn, field)), np.asarray(getattr(seed, field)))
+    assert 0 < np.abs(np.asarray(drawn.start_pos) - np.asarray(seed.start_pos)).max() <= 0.2
+    # a second lap, another name or a moved gate is another track
+    assert not is_track_alpha(load_track("track_alpha").with_laps(2))
+    alpha = load_track("track_alpha")
+    gates = list(alpha.gates)
+    gates[3] = dataclasses.replace(gates[3], pos=(gates[3].pos[0], gates[3].pos[1], 2.6))
+    moved = dataclasses.replace(alpha, gates=tuple(gates))
+    assert is_track_alpha(alpha) and not is_track_alpha(moved) and harness.resolve_course(moved) is moved
+
+
 def test_builtin_track_alpha_is_the_seed_track_gate_for_gate():
     ours, seed = to_course(load_track("track_alpha")), track_alpha()
     # within float32 rounding: the seed's course computes its cosines in float32 (3e-6 m off)
@@ -291,8 +316,8 @@ def fly():
     def run(course, points):
         return jax.lax.scan(lambda g, seg: body(course, g, seg), jnp.int32(0), (points[:-1], points[1:]))
 
-    def fly(track):
-        final, (passed, crashed) = run(to_course(track), jnp.asarray(_hermite_path(track), jnp.float32))
+    def fly(track, max_gates=MAX_GATES):
+        final, (passed, crashed) = run(to_course(track, max_gates), jnp.asarray(_hermite_path(track), jnp.float32))
         return int(final), np.asarray(passed), np.asarray(crashed)
     return fly
 
@@ -317,3 +342,43 @@ def test_a_multi_lap_race_counts_every_lap(fly):
     # the first lap alone is three gates: the same path stops counting after them
     n_one, _, _ = fly(track.with_laps(1))
     assert n_one == 3
+
+
+def test_a_32_gate_race_is_flown_through_32_slots(fly):
+    # 16 gates on a circle of radius 12 m, twice round: the longest race an env holds
+    gates = [{"pos": [12 * math.cos(a), 12 * math.sin(a), 2.5], "yaw_deg": math.degrees(a) + 90, "size_m": 1.2}
+             for a in np.arange(16) * 2 * math.pi / 16]
+    a0 = -math.pi / 16
+    track = parse_track({"name": "sixteen", "laps": 2, "gates": gates,
+                         "start": {"pos": [12 * math.cos(a0), 12 * math.sin(a0), 2.5], "yaw_deg": math.degrees(a0) + 90}})
+    assert track.n_race_gates == MAX_RACE_GATES == 32
+    n_passed, passed, crashed = fly(track, max_gates=32)
+    assert n_passed == 32 and passed.sum() == 32 and not crashed.any()
+
+
+def test_each_reset_draws_the_track_anew_and_every_lap_alike():
+    from icarus_jax.envs.env import make_env
+    from icarus_jax.envs.stages import DEFAULT_STAGES
+    track = load_track("figure8").with_laps(2)  # noise: gates +-0.2 m (z +-0.1), yaw +-5 deg
+    stage = track_stage(track, DEFAULT_STAGES[-1])
+    assert (stage.layout, stage.n_gates, stage.pos_noise_xy, stage.yaw_noise_deg) == ("track", 16, 0.2, 5.0)
+    env = make_env(stages=DEFAULT_STAGES + (stage,), track=track)
+    assert env.max_gates == 16
+    start = jax.jit(jax.vmap(lambda k: env.start(k, 3)))(jax.random.split(jax.random.PRNGKey(0), 64))
+    course = start.race.course
+    pos, yaw = np.asarray(course.pos), np.asarray(course.yaw)
+    nominal, nominal_yaw, _ = track.race_gates()
+    offset = pos - nominal[None]
+    assert np.abs(offset[..., :2]).max() <= 0.2 + 1e-5 and np.abs(offset[..., 2]).max() <= 0.1 + 1e-5
+    assert offset[..., :2].std() > 0.05  # really noisy, and different per reset
+    wrapped = np.angle(np.exp(1j * (yaw - nominal_yaw[None])))
+    assert np.abs(wrapped).max() <= math.radians(5.0) + 1e-5 and wrapped.std() > 0.01
+    np.testing.assert_array_equal(pos[:, :8], pos[:, 8:])  # one physical gate: the same in each lap
+    np.testing.assert_array_equal(yaw[:, :8], yaw[:, 8:])
+    assert np.all(np.asarray(course.n_gates) == 16)
+    # the start: the file's, +-0.2 m and +-5 deg
+    assert np.abs(np.asarray(course.start_pos) - np.array(track.start_pos)).max() <= 0.2 + 1e-5
+    heading = np.angle(np.exp(1j * (np.asarray(course.start_yaw) - math.radians(track.start_yaw_deg))))
+    assert np.abs(heading).max() <= math.radians(5.0) + 1e-5 and heading.std() > 0.01
+    with pytest.raises(ValueError, match="races a track"):
+        make_env(stages=(stage,))

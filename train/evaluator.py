@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from icarus_jax.config import TrainConfig
-from icarus_jax.eval.harness import MAX_STEPS, default_seed_base, make_eval_env
+from icarus_jax.eval.harness import EvalCourse, default_max_steps, default_seed_base, make_eval_env, resolve_course
 from icarus_jax.eval.kpis import summarize
 from icarus_jax.eval.rollout import rollout_fn
 from icarus_jax.eval.selection import SELECTION_RULE, pooled_kpis, validation_sets
@@ -36,15 +36,19 @@ def _abstract(tree):
 class PeriodicEvaluator:
     """`evaluator(params) -> results document` (a list of them, one per seed, with `n_seeds`)."""
 
-    def __init__(self, config: TrainConfig, n_seeds: int | None = None, course: str = "track_alpha",
-                 max_steps: int = MAX_STEPS):
+    def __init__(self, config: TrainConfig, n_seeds: int | None = None, course: EvalCourse = "track_alpha",
+                 max_steps: int | None = None):
         nets, _ = make_networks(OBS_SIZE, 4, config.hidden, jax.random.PRNGKey(0), config.init_log_std)
+        course = resolve_course(course)  # a run trained for a track scores that track
+        max_steps = default_max_steps(course) if max_steps is None else max_steps
         self.course, self.max_steps, self.action_mode = course, max_steps, config.action_mode
         self.n_seeds = n_seeds
         self.seed_base = default_seed_base(course)
         self.episodes = config.eval_episodes
-        # (course, seed base) of every set scored each time: the benchmark, then validation.
-        self.sets = [(course, self.seed_base)] + [(v.course, v.seed_base) for v in validation_sets(self.episodes)]
+        # (course, seed base) of every set scored each time: the benchmark (or the run's track), then
+        # validation (for a track: its own validation seeds, reusing its compiled rollout).
+        self.sets = [(course, self.seed_base)] + [(v.course, v.seed_base)
+                                                  for v in validation_sets(self.episodes, course)]
         self.envs, self._rollouts = {}, {}
         for name in dict.fromkeys(c for c, _ in self.sets):
             self.envs[name] = make_eval_env(name, max_steps, config.action_mode)
@@ -109,7 +113,7 @@ class PeriodicEvaluator:
                              dt_s=self.env.dt, timing=timing, action_mode=self.action_mode)
                    for raw, (name, base) in zip(raws, self.sets)]
         benchmark, validation = results[0], results[1:]
-        sets = validation_sets(self.episodes)
+        sets = validation_sets(self.episodes, self.course)
         return {**dict(benchmark), "validation": {
             "rule": SELECTION_RULE, "kpis": pooled_kpis(validation),
             "sets": [{**v.describe(), "harness_hash": r.harness_hash, "kpis": r.kpis}

@@ -20,6 +20,7 @@ from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer, save_policy
 from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, ConfigError, TrainConfig, config_hash
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.stages import STAGE_SETS
+from icarus_jax.envs.tracks import load_track, with_track_stage
 from icarus_jax.progress import ProgressBar, rewind_metrics
 from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
 from icarus_jax.runlock import RunLock
@@ -46,8 +47,12 @@ class RunError(ValueError):
 
 
 def env_for(config: TrainConfig) -> RacingEnv:
-    return make_env(stages=STAGE_SETS[config.stages], action_mode=config.action_mode,
-                    max_episode_steps=config.max_episode_steps)
+    stages, track = STAGE_SETS[config.stages], None
+    if config.track:  # --track: the curriculum, then a final stage on the track (envs/tracks.py)
+        track = load_track(config.track)
+        stages = with_track_stage(stages, track)
+    return make_env(stages=stages, action_mode=config.action_mode,
+                    max_episode_steps=config.max_episode_steps, track=track)
 
 
 class _StopFlag:
@@ -78,7 +83,8 @@ class _StopFlag:
 def default_evaluator(config: TrainConfig, n_seeds: int | None = None) -> PeriodicEvaluator:
     """Track Alpha evaluation of a policy's parameters (all episodes in one compiled call, compiled
     ahead of time; every seed of a sweep in the same call with `n_seeds`)."""
-    return PeriodicEvaluator(config, n_seeds=n_seeds)
+    course = load_track(config.track) if config.track else "track_alpha"  # best/ ranks on the run's track
+    return PeriodicEvaluator(config, n_seeds=n_seeds, course=course)
 
 
 # -- the run folder: config.json, resume overrides, the lock, disk errors -------------------------
