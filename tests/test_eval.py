@@ -19,7 +19,7 @@ import pytest
 from icarus_jax.envs.course import track_alpha
 from icarus_jax.envs.drone import DroneParams
 from icarus_jax.config import config_hash
-from icarus_jax.eval import cli, harness, report, rollout, video
+from icarus_jax.eval import cli, harness, kpis, report, rollout, video
 from icarus_jax.eval.grade import GRADE_STRINGS, grade, grade_letter, rank_key
 from icarus_jax.eval.pilot import TRACK_ALPHA_GAINS, as_arrays, scripted_policy
 
@@ -262,6 +262,10 @@ def test_video_of_one_episode(pilot, tmp_path):
     [], ["--pilot", "scripted", "--pretrained"], ["/no/such/run"], ["--pilot", "scripted", "--episodes", "0"],
     ["--pilot", "scripted", "--video", "x.avi"], ["--pilot", "scripted", "--bogus"],
     ["--pilot", "scripted", "--course", "moon"], ["--pilot", "scripted", "--trajectories", "x.txt"],
+    ["--pilot", "scripted", "--track", "moon"], ["--pilot", "scripted", "--laps", "2"],
+    ["--pilot", "scripted", "--track", "figure8", "--laps", "0"],
+    ["--pilot", "scripted", "--track", "figure8", "--laps", "5"],  # 40 gates: more than 32
+    ["--pilot", "scripted", "--track", "figure8", "--course", "random"],
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, capsys):
     assert cli.main(argv) == 2
@@ -387,3 +391,88 @@ def test_periodic_evaluation_records_benchmark_and_validation(constant_results, 
     assert val["kpis"]["grade"] == SEED_GRADES["D"] and val["kpis"]["mean_lap_time_s"] is None
     assert selection.selection_key(doc) == rank_key(val["kpis"])
     json.dumps(doc)  # JSON-ready as the trainer writes it
+
+
+# -- other tracks --------------------------------------------------------------------------------
+
+def test_cli_bad_track_file_is_one_line_and_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    for text, fragment in (("name = 'x'\n[start\n", "not valid TOML"),
+                           ("name = 'x'\n[start]\npos = [0, 0, 2]\nyaw_deg = 0\n[[gates]]\n"
+                            "pos = [5, 0, 0.3]\nyaw_deg = 0\nsize_m = 1.2\n", "under the floor")):
+        bad.write_text(text)
+        assert cli.main(["--pilot", "scripted", "--track", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and fragment in err and str(bad) in err and "Traceback" not in err
+
+
+def _raw_two_laps(gate_step, completed):
+    """The rollout's arrays for episodes of a 2-lap race of 3 gates (6 race gates, 10 slots)."""
+    e = len(gate_step)
+    steps = np.pad(np.asarray(gate_step), ((0, 0), (0, 4)), constant_values=-1)
+    return {"completed": np.asarray(completed), "crashed": ~np.asarray(completed), "n_gates": np.full(e, 6),
+            "gates_reached": (steps >= 0).sum(1), "gate_step": steps, "gate_speed": np.where(steps >= 0, 5.0, 0.0),
+            "final_pos": np.zeros((e, 3)) + [0.0, 0.0, 0.01], "bounds_lo": np.full((e, 3), -10.0),
+            "bounds_hi": np.full((e, 3), 10.0), "jerk_mean": np.zeros(e), "jerk_max": np.zeros(e),
+            "steps": steps.max(1), "episode_return": np.zeros(e), "gate_pos": np.zeros((e, 10, 3)),
+            "gate_yaw": np.zeros((e, 10)), "gate_size": np.ones((e, 10)), "start_pos": np.zeros((e, 3)),
+            "start_yaw": np.zeros(e)}
+
+
+def test_a_two_lap_race_needs_twice_the_gates_and_times_each_lap():
+    from icarus_jax.envs.tracks import parse_track
+    track = parse_track({"name": "tri", "laps": 2, "start": {"pos": [0.0, -5.0, 2.0], "yaw_deg": 90.0},
+                         "gates": [{"pos": [0.0, 0.0, 2.0], "yaw_deg": 90.0, "size_m": 1.2},
+                                   {"pos": [5.0, 5.0, 2.0], "yaw_deg": 0.0, "size_m": 1.2},
+                                   {"pos": [10.0, 0.0, 2.0], "yaw_deg": -90.0, "size_m": 1.2}]})
+    # episode 0 finishes both laps (gates at steps 50, 100, 150 | 210, 260, 300); episode 1 stops
+    # after lap 1 and one gate of lap 2: one lap timed, no race time, not complete.
+    raw = _raw_two_laps([[50, 100, 150, 210, 260, 300], [60, 110, 170, 230, -1, -1]], [True, False])
+    r = kpis.summarize(raw, course=track, seed_base=42, max_steps=800, dt_s=0.02, timing={})
+    ep, k = r.episodes, r.kpis
+    np.testing.assert_allclose(ep["lap_times_s"][0], [3.0, 3.0])  # 150 steps, then 300 - 150
+    np.testing.assert_allclose(ep["lap_times_s"][1], [3.4, np.nan])
+    assert k["laps"] == 2 and k["mean_race_time_s"] == pytest.approx(6.0)
+    assert k["mean_lap_time_s"] == pytest.approx(3.0) and k["mean_lap_times_s"] == pytest.approx([3.0, 3.0])
+    assert k["completion_rate"] == 0.5 and ep["gates_reached"].tolist() == [6, 4]
+    assert r.per_gate["reach_rate"].tolist() == [1.0, 1.0, 1.0, 1.0, 0.5, 0.5]  # 6 race gates
+    # the bound beside them, per lap and for the race
+    assert 0 < k["lap_time_bound_s"] < 3.0 and len(k["lap_times_bound_s"]) == 2
+    assert k["race_time_bound_s"] == pytest.approx(sum(k["lap_times_bound_s"]))
+    assert k["lap_time_bound_s"] == pytest.approx(k["race_time_bound_s"] / 2)
+    assert k["benchmark"] is False and r.track["laps"] == 2 and r.track["gates_per_lap"] == 3
+    doc = _strict(json.dumps(report.results_dict(r)))
+    assert doc["episodes"][1]["lap_times_s"] == [3.4, None]
+    assert doc["eval"]["track"]["hash"] == r.track["hash"] and doc["eval"]["stage"]["layout"] == "track"
+
+
+TRACK_32 = """name = "octagon"
+laps = 4
+[start]
+pos = [7.391, -3.061, 2.5]
+yaw_deg = 67.5
+""" + "".join(f"[[gates]]\npos = [{8 * math.cos(a):.4f}, {8 * math.sin(a):.4f}, 2.5]\nyaw_deg = {math.degrees(a) + 90:.2f}\n"
+              "size_m = 1.2\n" for a in np.arange(8) * math.pi / 4)
+
+
+def test_cli_scores_the_scripted_pilot_on_a_32_gate_track_file(tmp_path, capsys):
+    # 8 gates on Track Alpha's circle, 4 laps: 32 race gates, each lap timed, beside the bound
+    path = tmp_path / "octagon.toml"
+    path.write_text(TRACK_32)
+    argv = ["--pilot", "scripted", "--track", str(path), "--episodes", "2", "--max-steps", "1200",
+            "--json", str(tmp_path / "r.json")]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "octagon (8 gates x 4 laps" in out and "lap time bound" in out and "not the benchmark" in out
+    doc = _strict((tmp_path / "r.json").read_text(encoding="utf-8"))
+    k = doc["kpis"]
+    assert doc["harness_version"] == "1.0" and k["benchmark"] is False
+    assert doc["eval"]["track"]["name"] == "octagon" and len(doc["eval"]["track"]["hash"]) == 16
+    assert doc["eval"]["max_steps"] == 1200 and len(doc["per_gate"]) == 32
+    assert k["completion_rate"] == 1.0, k
+    for e in doc["episodes"]:
+        assert e["gates_reached"] == 32 and len(e["lap_times_s"]) == 4
+        assert e["lap_time_s"] == pytest.approx(sum(e["lap_times_s"]) / 4, abs=1e-6)
+        assert all(t > k["lap_time_bound_s"] * 0.9 for t in e["lap_times_s"])
+    assert 1.0 < k["lap_time_bound_s"] < k["mean_lap_time_s"]
+    assert k["laps"] == 4 and len(k["lap_times_bound_s"]) == 4

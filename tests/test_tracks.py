@@ -197,7 +197,8 @@ def test_to_course_pads_and_parks():
 
 def test_track_alpha_is_defined_once():
     # envs.course.track_alpha() is the one definition: the built-in file races its exact float32
-    # numbers, and the harness's benchmark env draws exactly its gates (only the start varies).
+    # numbers, and the harness's benchmark env draws its gates (computed inside jit, where XLA's
+    # cosines may round differently: within 4e-6 m) with only the start varying.
     from icarus_jax.eval import harness
     seed = track_alpha()
     ours = to_course(load_track("track_alpha"))
@@ -208,7 +209,7 @@ def test_track_alpha_is_defined_once():
     env = harness.make_eval_env("track_alpha")
     drawn = jax.jit(lambda key: env.start(key, 0))(jax.random.PRNGKey(42)).race.course
     for field in ("pos", "yaw", "size", "n_gates"):
-        np.testing.assert_array_equal(np.asarray(getattr(drawn, field)), np.asarray(getattr(seed, field)))
+        np.testing.assert_allclose(np.asarray(getattr(drawn, field)), np.asarray(getattr(seed, field)), atol=1e-5)
     assert 0 < np.abs(np.asarray(drawn.start_pos) - np.asarray(seed.start_pos)).max() <= 0.2
     # a second lap, another name or a moved gate is another track
     assert not is_track_alpha(load_track("track_alpha").with_laps(2))
@@ -382,3 +383,12 @@ def test_each_reset_draws_the_track_anew_and_every_lap_alike():
     assert np.abs(heading).max() <= math.radians(5.0) + 1e-5 and heading.std() > 0.01
     with pytest.raises(ValueError, match="races a track"):
         make_env(stages=(stage,))
+
+
+def test_train_cli_bad_track_is_one_line_and_exit_2(tmp_path, capsys):
+    from icarus_jax.train import cli as train_cli
+    bad = _write(tmp_path, EXAMPLE_TOML.replace("size_m = 1.0", "size_m = 9.0"))
+    assert train_cli.main(["--track", str(bad), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "track=" in err and "gate 2: size_m 9" in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
