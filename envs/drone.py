@@ -98,15 +98,15 @@ FLOOR_CLEARANCE_M = 0.05
 
 
 def build_mjcf(params: DroneParams = DroneParams(), render: bool = False,
-               render_gate_size_m: float = 1.2) -> str:
+               render_gate_size_m: float = 1.2, render_gates: int = MAX_GATES) -> str:
     """The MJCF text of the physics model, or with `render=True` of the render model.
 
     The physics model is the drone alone: one free body with its mass and inertia, four rotor
     sites and four motors; no geoms, no mocap bodies, no floor. Gates and floor are decided
     geometrically from the course arrays (contacts are off), so MJX has nothing else to pose at
     each substep (ten mocap gate bodies made bare `mjx.step` ~2.2x slower on a CPU). The render
-    model adds what videos draw: the drone's geoms, MAX_GATES mocap gates, a floor, a light and
-    cameras. Both share the drone body, so a physics qpos renders unchanged."""
+    model adds what videos draw: the drone's geoms, `render_gates` mocap gates (a course's slots),
+    a floor, a light and cameras. Both share the drone body, so a physics qpos renders unchanged."""
     xy, sign = params.rotor_layout()
     ixx, iyy, izz = params.inertia_kgm2
     km = params.yaw_torque_per_thrust_m
@@ -135,7 +135,7 @@ def build_mjcf(params: DroneParams = DroneParams(), render: bool = False,
         world = "\n".join([
             '    <light pos="0 0 30" dir="0 0 -1" directional="true"/>',
             '    <geom name="floor" type="plane" size="60 60 0.1" material="grid"/>',
-            *_render_gates(render_gate_size_m),
+            *_render_gates(render_gate_size_m, render_gates),
             '    <camera name="top" pos="0 0 28" xyaxes="1 0 0 0 1 0"/>',
         ])
         scene = """  <default><geom contype="0" conaffinity="0"/></default>
@@ -165,8 +165,8 @@ def build_mjcf(params: DroneParams = DroneParams(), render: bool = False,
     return "\n".join(line for line in lines if line.strip())
 
 
-def _render_gates(gate_size_m: float) -> list[str]:
-    """MAX_GATES mocap gate bodies (four frame bars each), parked under the floor until posed."""
+def _render_gates(gate_size_m: float, n_gates: int = MAX_GATES) -> list[str]:
+    """`n_gates` mocap gate bodies (four frame bars each), parked under the floor until posed."""
     half, w = gate_size_m / 2.0, GATE_FRAME_WIDTH_M / 2.0
     bars = [
         (0, 0, half + w, GATE_DEPTH_M / 2, half + 2 * w, w),
@@ -176,13 +176,15 @@ def _render_gates(gate_size_m: float) -> list[str]:
     ]
     geoms = "".join(f'<geom type="box" pos="{x} {y} {z}" size="{sx} {sy} {sz}" rgba="1 0.45 0 1"/>'
                     for x, y, z, sx, sy, sz in bars)
-    return [f'    <body name="gate{g}" mocap="true" pos="0 0 -10">{geoms}</body>' for g in range(MAX_GATES)]
+    return [f'    <body name="gate{g}" mocap="true" pos="0 0 -10">{geoms}</body>' for g in range(n_gates)]
 
 
 @functools.lru_cache(maxsize=8)
-def mj_model(params: DroneParams = DroneParams(), render: bool = False) -> mujoco.MjModel:
-    """The compiled MuJoCo model (host side): the physics model, or the render model for videos."""
-    return mujoco.MjModel.from_xml_string(build_mjcf(params, render=render))
+def mj_model(params: DroneParams = DroneParams(), render: bool = False,
+             render_gates: int = MAX_GATES) -> mujoco.MjModel:
+    """The compiled MuJoCo model (host side): the physics model, or the render model for videos
+    (with `render_gates` mocap gates: a course's slots)."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(params, render=render, render_gates=render_gates))
 
 
 def mjx_model(params: DroneParams = DroneParams()) -> mjx.Model:

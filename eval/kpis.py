@@ -88,15 +88,11 @@ def summarize(raw: Mapping[str, np.ndarray], *, course: EvalCourse, seed_base: i
     # Times are whole control steps; rounding drops float64 noise such as 2.2800000000000002.
     gate_time = np.where(passed, np.round(gate_step * dt_s, 6), np.nan)
     laps = track.laps if track is not None else 1
-    per_lap = np.maximum(n_gates_ep // laps, 1)
-    # the step each lap ends (its last gate), -1 before it: (E, laps)
-    lap_end = np.stack([np.where(n_gates_ep >= per_lap * (k + 1),
-                                 gate_step[np.arange(n_eps), np.clip(per_lap * (k + 1) - 1, 0, len(slots) - 1)], -1)
-                        for k in range(laps)], -1)
-    lap_done = lap_end >= 0
-    lap_times = np.where(lap_done, np.round(np.diff(np.concatenate([np.zeros((n_eps, 1)), lap_end], -1), axis=-1)
-                                            * dt_s, 6), np.nan)
-    lap_times = np.where(np.cumprod(lap_done, -1) > 0, lap_times, np.nan)
+    last_of_lap = np.clip((n_gates_ep // laps)[:, None] * np.arange(1, laps + 1) - 1, 0, len(slots) - 1)
+    lap_end = np.take_along_axis(gate_step, last_of_lap, 1)  # (E, laps) step each lap ended, -1 if not yet
+    ended = np.cumprod(lap_end >= 0, -1) > 0
+    since = np.diff(np.concatenate([np.zeros((n_eps, 1), np.int64), lap_end], -1), axis=-1)
+    lap_times = np.where(ended, np.round(since * dt_s, 6), np.nan)  # lap 1 from the start, at rest
     race_time = np.where(completed, np.round(lap_end[:, -1] * dt_s, 6), np.nan)
     lap_time = race_time if laps == 1 else np.round(race_time / laps, 6)
 

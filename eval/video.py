@@ -2,7 +2,7 @@
 
 Rendering happens on the host after the compiled evaluation: for each frame the drone's qpos and
 the gates' mocap poses are set in a `mujoco.MjData` of the render model
-(`envs.drone.mj_model(render=True)`: the drone, ten mocap gates and a floor) and drawn with
+(`envs.drone.mj_model(render=True)`: the drone, one mocap gate per course slot and a floor) and drawn with
 `mujoco.Renderer`. MuJoCo picks its OpenGL backend from `MUJOCO_GL` when it is first imported, so
 `configure_headless_gl()` must run before that (the CLI does it first thing): `egl` where libEGL
 loads (GPU machines, and Mesa on CPU-only ones), else `osmesa`. If this process imported MuJoCo
@@ -89,14 +89,14 @@ def render_frames(positions: np.ndarray, quats: np.ndarray, gate_pos: np.ndarray
                   *, stride: int = 2, size: tuple[int, int] = DEFAULT_SIZE, camera: str = "chase") -> np.ndarray:
     """Frames (F, H, W, 3) uint8 of one episode in this process (needs a working GL backend).
 
-    positions (T, 3) and quats (T, 4) w-x-y-z per control step; gate_pos (10, 3), gate_yaw (10,).
+    positions (T, 3) and quats (T, 4) w-x-y-z per control step; gate_pos (G, 3), gate_yaw (G,) for the course's G slots.
     camera: "chase" follows behind the drone, "top" is the model's overhead camera.
     """
     import mujoco
 
     from icarus_jax.envs.drone import mj_model
 
-    model = mj_model(render=True)  # the physics model has no geoms or gates to draw
+    model = mj_model(render=True, render_gates=len(gate_pos))  # the physics model has no geoms or gates
     data = mujoco.MjData(model)
     data.mocap_pos[:] = gate_pos
     data.mocap_quat[:] = _yaw_quats(np.asarray(gate_yaw, np.float64))
