@@ -165,7 +165,8 @@ def kpi_table(result: EvalResult) -> str:
     ]
     if result.track is not None:
         t = result.track
-        rows.insert(1, ("track", f"{t['name']} ({t['gates_per_lap']} gates x {t['laps']} laps, hash {t['hash']}, "
+        laps = f"{t['laps']} lap{'s' if t['laps'] != 1 else ''}"
+        rows.insert(1, ("track", f"{t['name']} ({t['gates_per_lap']} gates x {laps}, hash {t['hash']}, "
                                  f"{t['source']})"))
         rows.append(("note", "not the benchmark: a track other than Track Alpha"))
     elif not k["benchmark"]:
