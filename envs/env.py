@@ -18,6 +18,8 @@ What `State.info` holds:
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
@@ -264,7 +266,8 @@ class RacingEnv(Env):
         reward, terms = shape_reward(
             self.reward_params, sched, dt_s=dt, passed=passed.astype(jnp.float32),
             is_last=(gates_passed >= course.n_gates).astype(jnp.float32),
-            crashed=crashed.astype(jnp.float32), gates_passed_before=race.gates_passed,
+            crashed=crashed.astype(jnp.float32), stalled=budget_expired.astype(jnp.float32),
+            gates_passed_before=race.gates_passed,
             n_gates=course.n_gates, prev_dist=jnp.linalg.norm(gate_pos - p0),
             dist=jnp.linalg.norm(gate_pos - p1), drone_pos=p1, velocity=vel, body_x_world=rot[:, 0],
             gate_pos=gate_pos, gate_yaw=course.yaw[g], gate_size=course.size[g], action=applied,
@@ -291,9 +294,7 @@ class RacingEnv(Env):
         return data, race, obs, reward, outcome, terms
 
 
-def make_env(stages: tuple[StageConfig, ...] = DEFAULT_STAGES, action_mode: ActionMode | str = "ctbr",
-             drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
-             max_episode_steps: int = 1000, track: Track | None = None, max_gates: int | None = None) -> RacingEnv:
-    """Build the racing env (MJX model put on the device once); see RacingEnv for `track`."""
-    return RacingEnv(stages=stages, action_mode=action_mode, drone=drone, reward=reward,
-                     max_episode_steps=max_episode_steps, track=track, max_gates=max_gates)
+def make_env(**kwargs: Any) -> RacingEnv:
+    """Build the racing env (MJX model put on the device once); the keywords and their defaults
+    are RacingEnv's (`track`, `max_gates`: see there)."""
+    return RacingEnv(**kwargs)

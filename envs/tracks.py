@@ -48,6 +48,7 @@ import numpy as np
 from icarus_jax.envs.course import Course, MIN_GATE_Z_M, _finish, track_alpha
 from icarus_jax.envs.drone import GATE_DEPTH_M, GATE_FRAME_WIDTH_M, MAX_GATES, MAX_RACE_GATES
 from icarus_jax.envs.stages import StageConfig
+from icarus_jax.errors import ConfigError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -194,6 +195,17 @@ def with_track_stage(stages: tuple[StageConfig, ...], track: Track) -> tuple[Sta
     """A curriculum that ends on `track`: `stages`, then a stage racing it with its per-reset noise
     (promotion, smoothing and reward settings of the last of `stages`)."""
     return tuple(stages) + (track_stage(track, stages[-1]),)
+
+
+def training_track(config: Any) -> Track | None:
+    """The track a TrainConfig trains for (`config.track`, a built-in name or a file; None for
+    ""), its file's problems as one ConfigError line naming the field."""
+    if not config.track:
+        return None
+    try:
+        return load_track(config.track)
+    except TrackError as err:
+        raise ConfigError(f"track={config.track!r}: {err}") from None
 
 
 # -- reading ---------------------------------------------------------------------------------

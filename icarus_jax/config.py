@@ -12,18 +12,7 @@ import json
 import math
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """A config value is out of range; the message names the field and what is allowed."""
-
-
-def field_checker(obj: Any, prefix: str = ""):
-    """`need(ok, field, allowed)`: raise ConfigError "<prefix><field>=<value>: must be <allowed>"
-    unless ok. The one way configs and stages report a bad value."""
-    def need(ok: bool, field: str, allowed: str) -> None:
-        if not ok:
-            raise ConfigError(f"{prefix}{field}={getattr(obj, field)!r}: must be {allowed}")
-    return need
+from icarus_jax.errors import ConfigError, field_checker
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +47,7 @@ class TrainConfig:
     hidden: tuple[int, ...] = (256, 256)
     init_log_std: float = -0.5
     reward_scale: float = 1.0
+    stall_penalty: float = 1.0  # x a zero-speed crash's penalty when the gate-time budget expires
     normalize_advantage: bool = True
     # host loop
     iterations_per_chunk: int = 10  # train iterations per compiled call (one progress update)
@@ -85,26 +75,19 @@ class TrainConfig:
         return max(1, -(-self.total_steps // self.steps_per_iteration))
 
     def validate(self) -> "TrainConfig":
-        """Raise ConfigError naming the first bad field and its allowed range."""
+        """Raise ConfigError naming the first bad field and its allowed range (the fields that
+        depend on the stage set: `envs.stages.stages_for`)."""
         need = field_checker(self)
 
         need(self.total_steps > 0, "total_steps", "> 0")
         need(self.num_envs >= 1, "num_envs", ">= 1")
         need(self.action_mode in ("ctbr", "motors"), "action_mode", "'ctbr' or 'motors'")
-        from icarus_jax.envs.stages import STAGE_SETS
-        need(self.stages in STAGE_SETS, "stages", f"one of {sorted(STAGE_SETS)}")
-        if self.track:  # the file's own checks (envs/tracks.py), reported as one config line
-            from icarus_jax.envs.tracks import TrackError, load_track
-            try:
-                load_track(self.track)
-            except TrackError as err:
-                raise ConfigError(f"track={self.track!r}: {err}") from None
         need(self.max_episode_steps >= 1, "max_episode_steps", ">= 1")
         need(self.promotion_check in ("iteration", "step"), "promotion_check", "'iteration' or 'step'")
         need(0 <= self.promotion_window_per_env <= 64, "promotion_window_per_env", "in [0, 64]")
-        lowest = min(s.promotion_threshold for s in STAGE_SETS[self.stages])
-        need(0 <= self.demotion_threshold < lowest, "demotion_threshold",
-             f"in [0, {lowest}) (below every stage's promotion threshold; 0 disables)")
+        # The stage set's name and the demotion threshold against its promotion thresholds are
+        # checked where the stages are looked up (envs.stages.stages_for): the core knows no stages.
+        need(0 <= self.demotion_threshold < 1, "demotion_threshold", "in [0, 1) (0 disables)")
         need(1 <= self.demotion_patience <= 1000, "demotion_patience", "in [1, 1000] windows")
         need(0 <= self.stage_mix <= 0.9, "stage_mix", "in [0, 0.9]")
         need(self.unroll_length >= 1, "unroll_length", ">= 1")
@@ -124,6 +107,7 @@ class TrainConfig:
              "one or more positive layer widths, e.g. 256,256")
         need(-5 <= self.init_log_std <= 1, "init_log_std", "in [-5, 1]")
         need(self.reward_scale > 0, "reward_scale", "> 0")
+        need(0 <= self.stall_penalty <= 10, "stall_penalty", "in [0, 10] (0: stalling is free)")
         need(self.iterations_per_chunk >= 1, "iterations_per_chunk", ">= 1")
         need(self.checkpoint_every_chunks >= 1, "checkpoint_every_chunks", ">= 1")
         need(self.keep_checkpoints >= 1, "keep_checkpoints", ">= 1")
@@ -142,10 +126,14 @@ class TrainConfig:
         unknown = sorted(set(data) - names)
         if unknown:
             raise ConfigError(f"unknown config field(s) {', '.join(unknown)}")
-        data = dict(data)
+        data = {**_ADDED_FIELDS, **data}
         if "hidden" in data:
             data["hidden"] = tuple(data["hidden"])
         return cls(**data)
+
+
+# Fields added after runs were written: the value that reproduces a run whose config.json lacks one.
+_ADDED_FIELDS: dict[str, Any] = {"stall_penalty": 0.0}
 
 
 # On --resume a flag may change these fields: none changes a shape or a structure in the
@@ -153,7 +141,8 @@ class TrainConfig:
 # schedule end, other cadences). train.loop.apply_resume_overrides applies them.
 RESUME_OVERRIDABLE = frozenset({
     "total_steps", "max_episode_steps", "update_epochs", "learning_rate", "gamma", "gae_lambda",
-    "clip_eps", "ent_coef", "vf_coef", "max_grad_norm", "reward_scale", "normalize_advantage",
+    "clip_eps", "ent_coef", "vf_coef", "max_grad_norm", "reward_scale", "stall_penalty",
+    "normalize_advantage",
     "checkpoint_every_chunks", "keep_checkpoints", "eval_every_chunks", "eval_episodes", "devices",
     "promotion_check", "demotion_threshold", "demotion_patience", "stage_mix"})
 # Fixed for the life of a run, each with the reason a resume refuses to change it.
