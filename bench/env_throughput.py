@@ -17,19 +17,20 @@ lean substep in envs/drone.py).
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import mujoco
 
-from bench.common import device_info, peak_memory_bytes, print_table, time_call, write_json
+from bench.common import device_info, peak_memory_bytes, print_table, write_json
 from mujoco import mjx
 
+from icarus_jax.config import TrainConfig
 from icarus_jax.envs import make_env
 from icarus_jax.envs.drone import Drone, DroneParams, DynamicsScale, build_mjcf, mj_model
 from icarus_jax.envs.wrappers import AutoResetWrapper, default_pool_size, pool_reuse
-from icarus_jax.config import TrainConfig
 from icarus_jax.train.networks import DeterministicPolicy
 from icarus_jax.train.policy import networks_for
 
@@ -53,27 +54,43 @@ def reference_mjcf(params: DroneParams = DroneParams()) -> str:
 </mujoco>"""
 
 
-def _timed(run, carry, repeats: int, steps: int, batch: int) -> tuple[float, float]:
-    """(compile s, control steps/s) of `run(carry) -> carry`, fed its own output."""
-    t0 = time.perf_counter()
-    carry = run(carry)
-    jax.block_until_ready(carry)
-    compile_s = time.perf_counter() - t0
-    # A second warm-up call: MJX's output data may differ from a fresh `make_data` in weak
-    # types, which makes the call fed its own output trace and compile once more.
-    carry = run(carry)
-    jax.block_until_ready(carry)
-    holder = {"c": carry}
-
-    def once():
-        holder["c"] = run(holder["c"])
-        jax.block_until_ready(holder["c"])
-
-    median, _ = time_call(once, repeats)
-    return compile_s, batch * steps / median
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 
 
-def measure_reference(batch: int, steps: int, repeats: int) -> dict:
+class Timed:
+    """One compiled `run(carry) -> carry` (fed its own output) and its timings."""
+
+    def __init__(self, row: dict, run, carry, steps: int, batch: int):
+        t0 = time.perf_counter()
+        carry = run(carry)
+        jax.block_until_ready(carry)
+        row["compile_s"] = time.perf_counter() - t0
+        # A second warm-up call: MJX's output data may differ from a fresh `make_data` in weak
+        # types, which makes the call fed its own output trace and compile once more.
+        self.carry = jax.block_until_ready(run(carry))
+        self.row, self.run, self.work, self.times = row, run, batch * steps, []
+
+    def once(self, clock) -> None:
+        t0 = clock()
+        self.carry = jax.block_until_ready(self.run(self.carry))
+        self.times.append(clock() - t0)
+
+    def finish(self) -> dict:
+        self.row["steps_per_s"] = self.work / statistics.median(self.times)
+        self.row["best_steps_per_s"] = self.work / min(self.times)
+        self.row["ms_per_step"] = 1e3 * self.row["batch"] / self.row["steps_per_s"]
+        return self.row
+
+
+def time_round_robin(variants: list[Timed], repeats: int, clock) -> list[dict]:
+    """Time the variants in turns, `repeats` rounds: load from other work hits them alike."""
+    for _ in range(repeats):
+        for v in variants:
+            v.once(clock)
+    return [v.finish() for v in variants]
+
+
+def measure_reference(batch: int, steps: int) -> Timed:
     """Bare `mjx.step` of the reference quad, `substeps` per control step, near hover."""
     params = DroneParams()
     model = mjx.put_model(mujoco.MjModel.from_xml_string(reference_mjcf(params)))
@@ -84,13 +101,15 @@ def measure_reference(batch: int, steps: int, repeats: int) -> dict:
     def run(data):
         return jax.lax.scan(lambda d, _: (step(d), None), data, None, length=steps * params.substeps)[0]
 
-    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), data, repeats, steps, batch)
-    return {"batch": batch, "what": "reference quad, bare mjx.step", "compile_s": compile_s, "steps_per_s": sps}
+    return Timed({"batch": batch, "what": "reference quad, bare mjx.step"}, jax.jit(run, donate_argnums=0), data,
+                 steps, batch)
 
 
-def measure_drone(batch: int, steps: int, repeats: int) -> dict:
+def measure_drone(batch: int, steps: int, substep: str = "lean") -> Timed:
     """Our drone's `control_step` alone (its physics substeps), random actions, no racing logic."""
     drone = Drone(DroneParams())
+    if substep == "mjx":
+        full_mjx_substep(drone)
     d0 = mjx.make_data(drone.model)
     d0 = d0.replace(qpos=d0.qpos.at[2].set(50.0))
     data = jax.vmap(lambda _: d0)(jnp.arange(batch))
@@ -105,23 +124,22 @@ def measure_drone(batch: int, steps: int, repeats: int) -> dict:
             return (d, t, k), None
         return jax.lax.scan(body, carry, None, length=steps)[0]
 
-    compile_s, sps = _timed(jax.jit(run, donate_argnums=0), (data, thrust, jax.random.PRNGKey(1)),
-                            repeats, steps, batch)
-    return {"batch": batch, "what": "Drone.control_step alone", "compile_s": compile_s, "steps_per_s": sps}
+    return Timed({"batch": batch, "what": f"Drone.control_step alone ({substep} substep)"},
+                 jax.jit(run, donate_argnums=0), (data, thrust, jax.random.PRNGKey(1)), steps, batch)
 
 
-def full_mjx_substep(env) -> None:
-    """Make the env's drone step its physics with the whole `mjx.step` (the before)."""
-    spec = mujoco.MjSpec.from_string(build_mjcf(env.params))
+def full_mjx_substep(drone: Drone) -> None:
+    """Make the drone step its physics with the whole `mjx.step` (the before)."""
+    spec = mujoco.MjSpec.from_string(build_mjcf(drone.params))
     spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     full = mjx.put_model(spec.compile())
     # The rotors arrive as a body wrench in xfrc_applied: zero controls keep the motors (whose
     # transmission and actuation mjx.step still computes) from adding a second thrust.
-    env.drone.physics_step = lambda d: mjx.step(full, d.replace(ctrl=jnp.zeros_like(d.ctrl)))
+    drone.physics_step = lambda d: mjx.step(full, d.replace(ctrl=jnp.zeros_like(d.ctrl)))
 
 
-def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, render_model: bool = False,
-            substep: str = "lean", pool_fraction: float | None = None) -> dict:
+def measure(batch: int, steps: int, policy: bool, stage: int, render_model: bool = False,
+            substep: str = "lean", pool_fraction: float | None = None) -> Timed:
     env = make_env()
     if render_model:
         # The physics stepped on the render model (the same drone plus ten mocap gates and ~50
@@ -129,12 +147,11 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
         env.drone.model = mjx.put_model(mj_model(env.params, render=True))
         env._data0 = mjx.make_data(env.drone.model)
     if substep == "mjx":
-        full_mjx_substep(env)
+        full_mjx_substep(env.drone)
     pool = default_pool_size(batch, steps) if pool_fraction is None else max(1, round(batch * pool_fraction))
     wrapper = AutoResetWrapper(env, pool)
     nets, params = networks_for(TrainConfig(), jax.random.PRNGKey(1))  # the default preset's [256, 256]
     policy_fn = DeterministicPolicy(nets)
-    step = wrapper.step
 
     def run(carry):
         carry = (wrapper.refresh(carry[0], stage, 0.0), carry[1])  # once per call, as per iteration
@@ -146,20 +163,19 @@ def measure(batch: int, steps: int, repeats: int, policy: bool, stage: int, rend
                 a = policy_fn(params, s.obs) + 0.3 * jax.random.normal(k_a, (batch, 4))
             else:
                 a = jax.random.uniform(k_a, (batch, 4), minval=-1.0, maxval=1.0)
-            return (step(s, a), k), None
+            return (wrapper.step(s, a), k), None
         return jax.lax.scan(body, carry, None, length=steps)[0]
 
     state = jax.jit(lambda k: wrapper.reset(k, stage))(jax.random.split(jax.random.PRNGKey(0), batch))
     state = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
     run = jax.jit(run, donate_argnums=0)
     probe = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)  # `state` is donated
-    compile_s, sps = _timed(run, (state, jax.random.PRNGKey(2)), repeats, steps, batch)
-    last, _ = run((probe, jax.random.PRNGKey(3)))
-    resets, reused = (int(x) for x in pool_reuse(last))  # of one call
-    return {"batch": batch, "what": f"env ({substep} substep{', policy' if policy else ''})", "policy": policy,
-            "geoms": env.drone.model.ngeom, "pool": pool, "resets": resets, "reused": reused,
-            "compile_s": compile_s, "steps_per_s": sps,
-            "ms_per_step": 1e3 * batch / sps, "peak_mem_MiB": (peak_memory_bytes() or 0) / 2**20 or None}
+    row = {"batch": batch, "what": f"env ({substep} substep{', policy' if policy else ''})", "policy": policy,
+           "geoms": env.drone.model.ngeom, "pool": pool}
+    timed = Timed(row, run, (state, jax.random.PRNGKey(2)), steps, batch)
+    row["resets"], row["reused"] = (int(x) for x in pool_reuse(run((probe, jax.random.PRNGKey(3)))[0]))
+    row["peak_mem_MiB"] = (peak_memory_bytes() or 0) / 2**20 or None
+    return timed
 
 
 def main() -> None:
@@ -172,9 +188,12 @@ def main() -> None:
     p.add_argument("--render-model", action="store_true",
                    help="step the render model (ten mocap gates and geoms in it, as the physics model had)")
     p.add_argument("--pool", type=float, nargs="+", default=[None],
-                   help="reset-pool sizes as fractions of the batch (default: the trainer's)")
-    p.add_argument("--substep", choices=("lean", "mjx"), default="lean",
-                   help="the env's physics substep: the lean one of envs/drone.py, or the full mjx.step")
+                   help="reset-pool sizes as fractions of the batch, each measured (default: the trainer's)")
+    p.add_argument("--substep", choices=("lean", "mjx"), nargs="+", default=["lean"],
+                   help="the env's physics substep(s), each measured: the lean one of envs/drone.py, "
+                        "or the full mjx.step")
+    p.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
+                   help="wall time, or this process's CPU time (steadier on a shared CPU)")
     p.add_argument("--reference", action="store_true",
                    help="also time the bare-mjx.step reference quad and Drone.control_step alone; print ratios")
     p.add_argument("--json", default=None)
@@ -182,25 +201,26 @@ def main() -> None:
     info = device_info()
     rows, ratios = [], []
     for b in args.batch:
-        env_rows = [measure(b, args.steps, args.repeats, args.policy, args.stage, args.render_model, args.substep, f)
-                    for f in args.pool]
-        rows += env_rows
-        env_row = env_rows[0]
-        if args.reference:
-            ref, drone = measure_reference(b, args.steps, args.repeats), measure_drone(b, args.steps, args.repeats)
-            rows += [drone, ref]
-            ratios.append({"batch": b, "env_per_s": env_row["steps_per_s"], "physics_per_s": drone["steps_per_s"],
-                           "reference_per_s": ref["steps_per_s"],
-                           "env/ref": env_row["steps_per_s"] / ref["steps_per_s"],
-                           "physics/ref": drone["steps_per_s"] / ref["steps_per_s"]})
+        envs = {(sub, f): measure(b, args.steps, args.policy, args.stage, args.render_model, sub, f)
+                for sub in args.substep for f in args.pool}
+        drones = {sub: measure_drone(b, args.steps, sub) for sub in args.substep} if args.reference else {}
+        ref = [measure_reference(b, args.steps)] if args.reference else []
+        rows += time_round_robin([*envs.values(), *drones.values(), *ref], args.repeats, CLOCKS[args.clock])
+        for sub in drones:
+            env_sps = envs[sub, args.pool[0]].row["steps_per_s"]
+            phys_sps, ref_sps = drones[sub].row["steps_per_s"], ref[0].row["steps_per_s"]
+            ratios.append({"batch": b, "substep": sub, "env_per_s": env_sps, "physics_per_s": phys_sps,
+                           "reference_per_s": ref_sps, "env/ref": env_sps / ref_sps, "physics/ref": phys_sps / ref_sps})
     print(f"env throughput on {info['device']} ({info['backend']}), jax {info['jax']}, mujoco {info['mujoco']}")
-    print("steps_per_s: control steps (50 Hz, 4 physics substeps each) per second over the whole batch")
+    print(f"steps_per_s: control steps (50 Hz, 4 physics substeps each) per second over the whole batch "
+          f"({args.clock} clock; median and best of {args.repeats} calls, the variants of a batch timed in turns)")
     print_table(rows, ["batch", "what", "geoms", "pool", "resets", "reused", "compile_s", "steps_per_s",
-                       "ms_per_step", "peak_mem_MiB"])
+                       "best_steps_per_s", "ms_per_step", "peak_mem_MiB"])
     if ratios:
         print("\nenv / reference (control steps/s; reference = minimal free-body quad, bare mjx.step x4, "
               "no racing logic; physics = Drone.control_step alone):")
-        print_table(ratios, ["batch", "env_per_s", "physics_per_s", "reference_per_s", "env/ref", "physics/ref"])
+        print_table(ratios, ["batch", "substep", "env_per_s", "physics_per_s", "reference_per_s", "env/ref",
+                             "physics/ref"])
     write_json(args.json, {"bench": "env_throughput", "info": info, "args": vars(args), "rows": rows,
                            "ratios": ratios})
 
