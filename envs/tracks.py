@@ -34,6 +34,7 @@ a reset; only the nominal layout is checked for overlaps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -148,7 +149,7 @@ def to_course(track: Track, max_gates: int = MAX_GATES) -> Course:
         raise TrackError(f"{track.source}: {n} gates in the race ({len(track.gates)} x {track.laps} laps); "
                          f"this run holds at most {max_gates}")
     if is_track_alpha(track):
-        alpha = track_alpha()
+        alpha = _track_alpha_numbers()
         pos, yaw, size = (np.asarray(x)[:n] for x in (alpha.pos, alpha.yaw, alpha.size))
         start_pos, start_yaw = np.asarray(alpha.start_pos), np.asarray(alpha.start_yaw)
     pad = max_gates - n
@@ -157,9 +158,15 @@ def to_course(track: Track, max_gates: int = MAX_GATES) -> Course:
                        f32(np.pad(size, (0, pad), constant_values=1.0)), n, f32(start_pos), f32(start_yaw))
 
 
+@functools.lru_cache(maxsize=1)
+def _track_alpha_numbers() -> Course:
+    """`envs.course.track_alpha()` on the host, computed once."""
+    return jax.tree_util.tree_map(np.asarray, track_alpha())
+
+
 def is_track_alpha(track: Track, tol_m: float = 1e-5) -> bool:
     """Whether `track` is Track Alpha (one lap of its gates and start, within `tol_m` and 1e-6 rad)."""
-    alpha = track_alpha()
+    alpha = _track_alpha_numbers()
     n = int(alpha.n_gates)
     if track.laps != 1 or len(track.gates) != n:
         return False
