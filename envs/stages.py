@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from icarus_jax.errors import field_checker
-from icarus_jax.envs.drone import MAX_GATES
+from icarus_jax.envs.drone import MAX_RACE_GATES
 
 
 class Layout(enum.IntEnum):
@@ -28,6 +28,7 @@ class Layout(enum.IntEnum):
     SLALOM = 1
     RANDOM = 2
     CIRCLE = 3  # Track Alpha's family: gates evenly spaced on a circle, each facing along it
+    TRACK = 4  # a track's gates (envs/tracks.py), given to the env when it is built
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +36,7 @@ class StageConfig:
     """One curriculum stage: the seed's fields plus noise, wind, smoothing and reward pressure."""
 
     n_gates: int = 3
-    layout: str = "straight"  # "straight" | "slalom" | "random" | "circle"
+    layout: str = "straight"  # "straight" | "slalom" | "random" | "circle" | "track"
     spacing: float = 5.0  # m between consecutive gates (circle: the radius is derived from it)
     lateral_m: float = 0.0  # slalom: the gates' alternating y offset
     max_turn_deg: float = 0.0  # random: the walk's largest turn per gate
@@ -71,8 +72,8 @@ class StageConfig:
         """Raise ConfigError (a ValueError) naming the field and its allowed range."""
         need = field_checker(self, f"{name}.")
 
-        need(1 <= self.n_gates <= MAX_GATES, "n_gates", f"in [1, {MAX_GATES}]")
-        need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle")
+        need(1 <= self.n_gates <= MAX_RACE_GATES, "n_gates", f"in [1, {MAX_RACE_GATES}]")
+        need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle|track")
         need(self.spacing > 0, "spacing", "> 0")
         need(0 <= self.max_turn_deg <= 180, "max_turn_deg", "in [0, 180] degrees")
         need(self.height >= 0.5, "height", ">= 0.5 m")

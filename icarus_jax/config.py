@@ -24,6 +24,7 @@ class TrainConfig:
     num_envs: int = 8192
     action_mode: str = "ctbr"  # "ctbr" (collective thrust + body rates) or "motors"
     stages: str = "default"  # named stage set (envs.stages)
+    track: str = ""  # a built-in track name or track file: a final stage on it after the stages
     max_episode_steps: int = 1000  # control steps (50 Hz)
     # curriculum decision (each stage's threshold and window: envs.stages)
     promotion_check: str = "iteration"  # "iteration": one test per iteration; "step": every env step
@@ -146,6 +147,7 @@ RESUME_FIXED = {
     "num_envs": "it sets the env batch's shape in the training state",
     "action_mode": "it changes what the policy's outputs mean",
     "stages": "the curriculum state belongs to its stage set",
+    "track": "the curriculum state belongs to its stage set, the track's stage last",
     "unroll_length": "it sets the rollout's shape and the env steps per iteration",
     "num_minibatches": "it sets the minibatch shapes and the learning-rate schedule's step count",
     "lr_schedule": "it changes the optimizer state's structure",

@@ -21,6 +21,7 @@ from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, TrainConfig, con
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.rewards import RewardParams
 from icarus_jax.envs.stages import stages_for
+from icarus_jax.envs.tracks import training_track, with_track_stage
 from icarus_jax.errors import ConfigError
 from icarus_jax.progress import ProgressBar, rewind_metrics
 from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
@@ -52,13 +53,17 @@ def validated(config: TrainConfig) -> TrainConfig:
     """The config checked whole (ConfigError naming the first bad field): its own fields, then
     those that depend on its stage set."""
     stages_for(config.validate())
+    training_track(config)  # --track: the file's own checks
     return config
 
 
 def env_for(config: TrainConfig) -> RacingEnv:
-    return make_env(stages=stages_for(config), action_mode=config.action_mode,
+    stages, track = stages_for(config), training_track(config)
+    if track is not None:  # --track: the curriculum, then a final stage on the track (envs/tracks.py)
+        stages = with_track_stage(stages, track)
+    return make_env(stages=stages, action_mode=config.action_mode,
                     reward=RewardParams(stall_penalty=config.stall_penalty),
-                    max_episode_steps=config.max_episode_steps)
+                    max_episode_steps=config.max_episode_steps, track=track)
 
 
 class _StopFlag:
@@ -89,7 +94,8 @@ class _StopFlag:
 def default_evaluator(config: TrainConfig, n_seeds: int | None = None) -> PeriodicEvaluator:
     """Track Alpha evaluation of a policy's parameters (all episodes in one compiled call, compiled
     ahead of time; every seed of a sweep in the same call with `n_seeds`)."""
-    return PeriodicEvaluator(config, n_seeds=n_seeds)
+    course = training_track(config) or "track_alpha"  # best/ ranks on the run's track
+    return PeriodicEvaluator(config, n_seeds=n_seeds, course=course)
 
 
 # -- the run folder: config.json, resume overrides, the lock, disk errors -------------------------
