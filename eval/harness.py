@@ -200,11 +200,20 @@ def harness_hash(course: EvalCourse = "track_alpha", max_steps: int = MAX_STEPS,
     track's gates through its hash). Track Alpha's is unchanged since harness 1.0."""
     course = resolve_course(course)
     spec = {"version": HARNESS_VERSION, "course": course_name(course), "max_steps": max_steps,
-            "action_mode": action_mode, "stage": dataclasses.asdict(course_stage(course)),
+            "action_mode": action_mode, "stage": _stage_spec(course_stage(course)),
             "drone": dataclasses.asdict(drone)}
     if isinstance(course, Track):
         spec["track"] = track_hash(course)
     return _hash_json(spec)
+
+
+def _stage_spec(stage: StageConfig) -> dict[str, Any]:
+    """The stage as harness 1.0 hashed it: one `lateral` field (slalom metres or random degrees)
+    where StageConfig now has `lateral_m` and `max_turn_deg`, so renaming fields moves no hash."""
+    spec = dataclasses.asdict(stage)
+    lateral_m, max_turn_deg = spec.pop("lateral_m"), spec.pop("max_turn_deg")
+    spec["lateral"] = max_turn_deg if stage.layout == "random" else lateral_m
+    return spec
 
 
 def _hash_json(obj: Any) -> str:

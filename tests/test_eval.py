@@ -476,3 +476,13 @@ def test_cli_scores_the_scripted_pilot_on_a_32_gate_track_file(tmp_path, capsys)
         assert all(t > k["lap_time_bound_s"] * 0.9 for t in e["lap_times_s"])
     assert 1.0 < k["lap_time_bound_s"] < k["mean_lap_time_s"]
     assert k["laps"] == 4 and len(k["lap_times_bound_s"]) == 4
+
+
+def test_benchmark_hashes_are_harness_1_0s():
+    # The values the harness-1.0 code gave (also stored in docs/track_alpha_eval.json): refactors
+    # that rename stage fields must not move them, or stored results stop matching.
+    from icarus_jax.eval.harness import harness_hash
+
+    assert harness_hash("track_alpha") == "c7c063b96336afd4"
+    assert harness_hash("random") == "3d957299853203e9"
+    assert harness_hash("random_max") == "a44d73eca36193f1"
