@@ -13,6 +13,7 @@ import pytest
 
 from icarus_jax.envs.curriculum import (
     init_curriculum, scheduled_params, scheduler_progress, success_rate, update_curriculum)
+from icarus_jax.envs.drone import MAX_RACE_GATES
 from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig, stack_stages
 
 # The seed: "at 40% success in stage 1, lerp(250, 150, 0.43)": 0.43 = (0.4 - r0) / (0.8 - r0)
@@ -224,7 +225,7 @@ def test_speed_scheduler_follows_the_window_and_resets_on_promotion():
 
 def test_stage_configs_validate_their_fields():
     with pytest.raises(ValueError, match="n_gates"):
-        stack_stages((dataclasses.replace(DEFAULT_STAGES[0], n_gates=11),))
+        stack_stages((dataclasses.replace(DEFAULT_STAGES[0], n_gates=MAX_RACE_GATES + 1),))
     with pytest.raises(ValueError, match="promotion_threshold"):
         stack_stages((dataclasses.replace(DEFAULT_STAGES[0], promotion_threshold=1.5),))
 
