@@ -380,9 +380,9 @@ def test_failed_write_inside_orbax_is_a_disk_error(tmp_path, monkeypatch):
 def test_full_disk_at_the_end_exits_4_with_one_line_and_keeps_the_checkpoint(reference, tmp_path, capsys,
                                                                              monkeypatch):
     """Through the CLI: the policy written when a run ends meets a full disk."""
-    import icarus_jax.checkpoint as checkpoint
+    import icarus_jax.train.policy as policy
     run = _copy(reference, tmp_path)
-    monkeypatch.setattr(checkpoint, "atomic_write", _refuse(errno.ENOSPC))
+    monkeypatch.setattr(policy, "atomic_write", _refuse(errno.ENOSPC))
     rc, _, err = _train_cli(["--resume", run, "--no-progress"], capsys)
     assert rc == 4
     _one_line_error(err, f"writing {run / 'policy' / 'policy.msgpack'} failed: No space left on device (ENOSPC)",
