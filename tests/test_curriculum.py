@@ -342,42 +342,16 @@ def test_mixed_in_episodes_never_fill_the_window(table):
     assert int(state.episodes_total) == 9 and int(state.successes_total) == 5
 
 
-def _premature_promotions(rule: str, num_envs: int, n_iterations: int, seed: int) -> int:
-    """Promotions of a stage whose true success is 0.7 (threshold 0.8, window 100) in a synthetic
-    stream, starting over after each: every env finishes an episode with probability 1/50 per
-    step, 32 steps an iteration; the rule tests every step ("step") or every iteration."""
-    from icarus_jax.envs.curriculum import widen_windows
-
-    stage = StageConfig(n_gates=3, promotion_window=100, promotion_threshold=0.8)
-    table = stack_stages((stage, dataclasses.replace(stage, n_gates=5)))
-    if rule == "iteration":
-        table = widen_windows(table, num_envs)
-    rng = np.random.default_rng(seed)
-    done = rng.random((n_iterations, 32, num_envs)) < 1 / 50
-    success = rng.random((n_iterations, 32, num_envs)) < 0.7
-    if rule == "iteration":  # one update per iteration, over its outcomes in time order
-        done, success = done.reshape(n_iterations, 1, -1), success.reshape(n_iterations, 1, -1)
-
-    @jax.jit
-    def count(done, success):
-        def body(carry, x):
-            state, n = carry
-            state = update_curriculum(state, table, *x)
-            promoted = state.stage > 0
-            state = jax.tree_util.tree_map(lambda a, b: jnp.where(promoted, a, b), init_curriculum(table), state)
-            return (state, n + promoted.astype(jnp.int32)), None
-        flat = (done.reshape((-1,) + done.shape[2:]), success.reshape((-1,) + success.shape[2:]))
-        return jax.lax.scan(body, (init_curriculum(table), jnp.zeros((), jnp.int32)), flat)[0][1]
-
-    return int(count(jnp.asarray(done), jnp.asarray(success)))
-
-
 def test_iteration_rule_does_not_promote_a_70_percent_stage_by_chance():
     # 2048 envs finish ~41 episodes a step: the seed's rule (window 100, tested every step) sees a
     # fresh 100-episode window every 2-3 steps and passes 0.8 by chance (P ~ 0.017 each); a window
     # of the batch's size (2048 outcomes), tested once an iteration, has P ~ 1e-25.
-    step = _premature_promotions("step", 2048, 16, seed=0)
-    iteration = _premature_promotions("iteration", 2048, 16, seed=0)
+    # bench/promotion_rule.py's synthetic stream (stage 0's threshold 0.8 and window 100, true
+    # success 0.7, episodes ending with probability 1/50 a step) through the real update_curriculum.
+    from bench.promotion_rule import premature_promotions
+
+    step = premature_promotions("step", 2048, 16, success=0.7, episode_steps=50, seed=0)
+    iteration = premature_promotions("iteration", 2048, 16, success=0.7, episode_steps=50, seed=0)
     assert step >= 2, step
     assert iteration == 0
 
