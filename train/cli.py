@@ -20,6 +20,8 @@ EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last g
 
 # What the default preset's run took, launch to exit, on the machines it was measured on
 # (BENCHMARKS.md): seconds per million env steps, and the machine. Printed as the expected duration.
+# CPU: session 1, 15.2M steps in 890 s of loop plus start-up; GPU: session 2, 200M steps in a
+# 75 s loop plus 25 s warm start-up.
 MEASURED_DEFAULT_RUN = {
     "cpu": (61.0, "a 2-core CPU"),
     "gpu": (0.50, "one H100"),
