@@ -3,13 +3,16 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Writes logs and JSON
 # under $OUT/r and tars them into $OUT/results.tgz. Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default sweep braxfast
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default sweep braxfast export
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary)
 set -u
 export PYTHONUNBUFFERED=1
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl && export PYTHONPATH=$PWD/.site || exit 1
-python3 -m pip install -q --no-index --no-deps --no-build-isolation --target .site . || exit 1
+export PYTHONPATH=$PWD/.site
+if [ ! -f .site/.installed.$PPID ]; then  # a second invocation from the same shell reuses it
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl || exit 1
+  python3 -m pip install -q --no-index --no-deps --no-build-isolation --target .site . && touch .site/.installed.$PPID || exit 1
+fi
 R=${OUT:-/tmp/out}/r; mkdir -p "$R"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$R/gpu.txt"
 python3 -c "import jax, mujoco, sys; print(jax.__version__, mujoco.__version__, sys.version)" | tee -a "$R/gpu.txt"
@@ -24,6 +27,7 @@ for part in $parts; do case $part in
   startup) TMO=150 run startup python3 -m bench.startup --preset default --runs cold warm --json "$R/startup.json";;
   default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;
   sweep) TMO=330 run sweep python3 -m icarus_jax.train --seeds 5 --out "$R/sweep" --no-progress;;
+  export) TMO=200 run export python3 -m pytest -q -p no:cacheprovider tests/test_export.py;;
   braxfast) TMO=200 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --brax-curve off --json "$R/brax.json";;
   sweep:*) name=${part#sweep:}; flags=${name#*:}; name=${name%%:*}
     TMO=${SWEEP_TMO:-420} run "$name" python3 -m icarus_jax.train --out "$R/$name" --no-progress ${flags//,/ }
