@@ -28,7 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description="Export the deterministic policy (tanh of the mean) to ONNX "
                       "and/or dependency-free C99, with its interface as JSON and a NumPy observation builder.")
     p.add_argument("target", nargs="?", metavar="RUN_OR_CHECKPOINT",
-                   help="a training run directory, its best/ or policy/ folder, or a policy file")
+                   help="a training run directory, its best/ or policy/ folder, a policy file, or a training "
+                   "checkpoint (RUN/checkpoints/ITERATION; a run with no policy folder yet: its newest)")
     p.add_argument("--pretrained", action="store_true", help="export the policy shipped in the package")
     p.add_argument("--onnx", metavar="FILE.onnx", help="write the ONNX model here")
     p.add_argument("--c", metavar="DIR", dest="c_dir", help="write icarus_policy.h/.c into this folder")

@@ -248,19 +248,50 @@ class TrainCheckpointer:
         restored = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
         return from_saveable(restored, manifest, template)
 
-    def arrays(self, step: int | None = None) -> tuple[int, list[np.ndarray]]:
-        """(iteration, every array of the newest intact checkpoint in manifest order), read
-        through its manifest without a config: to compare two runs' whole training states."""
-        step = self.latest() if step is None else step
+    def _read_leaves(self, step: int | None, wanted: Callable[[str], bool]) -> tuple[int, dict[str, np.ndarray]]:
+        """(iteration, {manifest path: array} of the leaves whose path is `wanted`) of checkpoint
+        `step` (None: the newest intact one), read through its manifest without a template."""
         if step is None:
-            raise CheckpointError(f"{self.run_dir}: no intact checkpoint")
+            step = self.latest()
+            if step is None:
+                raise CheckpointError(f"{self.run_dir}: no intact checkpoint")
+        elif step not in self.steps():
+            raise CheckpointError(f"{self.directory / str(step)}: no such checkpoint")
+        elif self.problem(step) is not None:
+            raise CheckpointError(f"checkpoint {step} of {self.run_dir} is not intact ({self.problem(step)})")
         ckptr, ocp = self._checkpointer(), self._ocp
         step_dir = self.directory / str(step)
         manifest = ckptr.restore(step_dir, args=ocp.args.Composite(manifest=ocp.args.JsonRestore()))["manifest"]
-        abstract = {f"leaf_{i:05d}": jax.ShapeDtypeStruct(tuple(m["shape"]), np.dtype(m["dtype"]))
-                    for i, m in enumerate(manifest["leaves"]) if int(np.prod(m["shape"]))}
+        saved = {f"leaf_{i:05d}": m for i, m in enumerate(manifest["leaves"])}
+        # The whole state is read (orbax's partial restore differs between its versions).
+        abstract = {k: jax.ShapeDtypeStruct(tuple(m["shape"]), np.dtype(m["dtype"]))
+                    for k, m in saved.items() if int(np.prod(m["shape"]))}
         restored = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
-        return step, [np.asarray(restored[k]) for k in sorted(restored)]
+        return step, {m["path"]: np.asarray(restored[k]) if k in restored else np.zeros(m["shape"], m["dtype"])
+                      for k, m in saved.items() if wanted(m["path"])}
+
+    def arrays(self, step: int | None = None) -> tuple[int, list[np.ndarray]]:
+        """(iteration, every array of the newest intact checkpoint in manifest order), read
+        through its manifest without a config: to compare two runs' whole training states."""
+        step, leaves = self._read_leaves(step, lambda path: True)
+        return step, [a for a in leaves.values() if a.size]
+
+    def restore_part(self, template: Any, prefix: str, step: int | None = None) -> tuple[int, Any]:
+        """(iteration, the part of the saved state at `prefix`, shaped like `template`): e.g. the
+        policy's parameters (".params") without the env batch, optimizer or a training config's
+        env. CheckpointIncompatible when the saved part is not that shape."""
+        paths, leaves = _leaves_with_paths(template)
+        step, saved = self._read_leaves(step, lambda path: path.startswith(prefix))
+        out = []
+        for path, leaf in zip(paths, leaves):
+            got = saved.get(prefix + path)
+            if got is None or got.shape != np.shape(leaf) or got.dtype != jnp.asarray(leaf).dtype:
+                raise CheckpointIncompatible(
+                    f"checkpoint {step} of {self.run_dir}: {prefix + path} is "
+                    f"{'missing' if got is None else f'{got.dtype}{list(got.shape)}'}, the config expects "
+                    f"{jnp.asarray(leaf).dtype}{list(np.shape(leaf))}")
+            out.append(jnp.asarray(got))
+        return step, jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), out)
 
     def close(self) -> None:
         if self._orbax is not None:

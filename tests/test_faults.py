@@ -283,6 +283,34 @@ def test_corrupt_policy_file_is_one_line_and_exit_2(reference, tmp_path, capsys,
     _one_line_error(capsys.readouterr().err, *needles)
 
 
+def test_run_killed_before_its_policy_folder_exports_from_its_checkpoints(reference, tmp_path, capsys):
+    # A run killed before its first evaluation has checkpoints but no policy folder: export (and
+    # eval) take the policy from its newest intact checkpoint, or from the one named.
+    from icarus_jax.eval.cli import main as eval_main
+    from icarus_jax.export import cli as export_cli, weights
+    from icarus_jax.train.policy import load_policy
+    run = _copy(reference, tmp_path)
+    shutil.rmtree(run / "policy")
+    _, final, _ = load_policy(reference / "policy")  # written from the state of the last iteration
+    _, params, meta = load_policy(run)
+    assert meta["iteration"] == ITERS and meta["source"] == "checkpoint"
+    for x, y in zip(jax.tree_util.tree_leaves(final), jax.tree_util.tree_leaves(params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    older = TrainCheckpointer(run).steps()[0]
+    _, params_older, meta = load_policy(run / "checkpoints" / str(older))
+    assert meta["iteration"] == older < ITERS
+    assert not np.array_equal(weights.policy_layers(params_older)[0][0], weights.policy_layers(params)[0][0])
+    assert export_cli.main([str(run / "checkpoints"), "--c", str(tmp_path / "c")]) == 0
+    assert f"iteration {ITERS}" in (tmp_path / "c" / "icarus_policy.c").read_text()
+    capsys.readouterr()
+    victim = _array_file(run / "checkpoints" / str(older))  # a named checkpoint that is damaged
+    victim.write_bytes(victim.read_bytes()[:10])
+    assert export_cli.main([str(run / "checkpoints" / str(older)), "--c", str(tmp_path / "c2")]) == 2
+    _one_line_error(capsys.readouterr().err, f"checkpoint {older}", "not intact")
+    assert eval_main([str(run / "checkpoints" / str(older))]) == 2  # eval reads the same paths
+    _one_line_error(capsys.readouterr().err, f"checkpoint {older}", "not intact")
+
+
 # -- flags on --resume ----------------------------------------------------------------------------
 def test_resume_fields_are_partitioned():
     import dataclasses

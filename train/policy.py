@@ -56,10 +56,44 @@ def _policy_dir(path: Path) -> Path:
     for candidate in (path, path / "best", path / "policy"):
         if (candidate / POLICY_META).is_file():
             return candidate
-    if (path / "checkpoints").is_dir() or (path / "config.json").is_file():
-        raise CheckpointError(f"{path}: run has no exported policy yet (best/ or policy/); "
-                              "it is written at the first evaluation or when training ends")
-    raise CheckpointError(f"{path}: not a run directory, policy directory or policy file")
+    if (path / "config.json").is_file():
+        raise CheckpointError(f"{path}: run has no exported policy yet (best/ or policy/) and no "
+                              "checkpoint; both are written as training goes on")
+    raise CheckpointError(f"{path}: not a run directory, policy directory, checkpoint or policy file")
+
+
+def _checkpoint_of(path: Path) -> tuple[Path, int | None] | None:
+    """(run directory, iteration or None for the newest intact one) when `path` names a training
+    checkpoint: a run's checkpoints/<iteration>/ or checkpoints/ folder, or a run that has
+    checkpoints but no policy folder yet (killed before its first evaluation)."""
+    if path.parent.name == "checkpoints" and path.name.isdigit() and path.is_dir():
+        return path.parent.parent, int(path.name)
+    if path.name == "checkpoints" and path.is_dir():
+        return path.parent, None
+    has_policy = any((c / POLICY_META).is_file() for c in (path, path / "best", path / "policy"))
+    if not has_policy and (path / "checkpoints").is_dir() and (path / "config.json").is_file():
+        return path, None
+    return None
+
+
+def _load_checkpoint_policy(run_dir: Path, step: int | None) -> tuple[DeterministicPolicy, Params, dict]:
+    """The policy part of a training checkpoint, with the run's config.json."""
+    from icarus_jax.checkpoint import TrainCheckpointer
+    from icarus_jax.train.loop import read_run_config
+
+    try:
+        config, _ = read_run_config(run_dir / "config.json")
+    except RunFileError as err:
+        raise CheckpointError(str(err)) from None
+    nets, template = networks_for(config)
+    checkpointer = TrainCheckpointer(run_dir)
+    try:
+        step, params = checkpointer.restore_part(template, ".params", step)
+    finally:
+        checkpointer.close()
+    meta = {"config": config.to_json(), "iteration": step, "source": "checkpoint",
+            "directory": str(checkpointer.directory / str(step))}
+    return DeterministicPolicy(nets), params, meta
 
 
 def _read_meta(meta_path: Path) -> tuple[dict, TrainConfig]:
@@ -73,7 +107,9 @@ def _read_meta(meta_path: Path) -> tuple[dict, TrainConfig]:
 
 
 def load_policy(path: str | os.PathLike) -> tuple[DeterministicPolicy, Params, dict]:
-    """(policy_fn, params, meta) from a run, `best/`/`policy/` directory or the shipped policy.
+    """(policy_fn, params, meta) from a run, `best/`/`policy/` directory or the shipped policy,
+    or from a training checkpoint (checkpoints/<iteration>/, or the newest intact one of a run
+    that has no policy folder yet).
 
     `policy_fn(params, obs) -> action` is deterministic (the squashed mean); policies of equal
     networks are equal, so the harness reuses one compiled evaluator for them.
@@ -83,6 +119,9 @@ def load_policy(path: str | os.PathLike) -> tuple[DeterministicPolicy, Params, d
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: no such file or directory")
+    checkpoint = _checkpoint_of(path)
+    if checkpoint is not None:
+        return _load_checkpoint_policy(*checkpoint)
     directory = _policy_dir(path)
     meta_path, params_path = directory / POLICY_META, directory / POLICY_PARAMS
     meta, config = _read_meta(meta_path)
