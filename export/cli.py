@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from icarus_jax.errors import CliError, OneLineParser, run_cli
+from icarus_jax.runtime import configure
 
 PROG = "python -m icarus_jax.export"
 REFERENCE_FILE = "icarus_obs.py"
@@ -81,6 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
+    configure()  # compilation cache, quiet MJX import: loading a policy imports the env
     from icarus_jax.train.policy import pretrained_path
     from icarus_jax.runfiles import atomic_write
     from icarus_jax.export import c_code, interface, weights

@@ -289,6 +289,17 @@ def test_unknown_format_and_unwritable_outputs(tmp_path, capsys):
     assert "cannot write" in _one_line_error(capsys, ["--pretrained", "--c", str(blocked)])
 
 
+def test_module_entry_point_writes_and_prints_only_what_it_wrote(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "icarus_jax.export", "--pretrained", "--c", str(tmp_path)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    # MJX's two Warp-absent lines are dropped, as in train and eval: only the files are listed.
+    names = ["icarus_policy.h", "icarus_policy.c", "icarus_interface.json", "icarus_obs.py"]
+    assert run.stdout.splitlines() == [f"wrote {tmp_path / n} ({(tmp_path / n).stat().st_size} bytes)"
+                                       for n in names], run.stdout
+    assert "Failed to import" not in run.stderr
+
+
 def test_module_entry_point_from_the_checkout():
     run = subprocess.run([sys.executable, "-m", "icarus_jax.export", "--pretrained", "--onnx", "policy.txt"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
