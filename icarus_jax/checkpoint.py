@@ -257,8 +257,8 @@ class TrainCheckpointer:
                 raise CheckpointError(f"{self.run_dir}: no intact checkpoint")
         elif step not in self.steps():
             raise CheckpointError(f"{self.directory / str(step)}: no such checkpoint")
-        elif self.problem(step) is not None:
-            raise CheckpointError(f"checkpoint {step} of {self.run_dir} is not intact ({self.problem(step)})")
+        elif (problem := self.problem(step)) is not None:
+            raise CheckpointError(f"checkpoint {step} of {self.run_dir} is not intact ({problem})")
         ckptr, ocp = self._checkpointer(), self._ocp
         step_dir = self.directory / str(step)
         manifest = ckptr.restore(step_dir, args=ocp.args.Composite(manifest=ocp.args.JsonRestore()))["manifest"]
@@ -280,18 +280,18 @@ class TrainCheckpointer:
         """(iteration, the part of the saved state at `prefix`, shaped like `template`): e.g. the
         policy's parameters (".params") without the env batch, optimizer or a training config's
         env. CheckpointIncompatible when the saved part is not that shape."""
-        paths, leaves = _leaves_with_paths(template)
-        step, saved = self._read_leaves(step, lambda path: path.startswith(prefix))
-        out = []
-        for path, leaf in zip(paths, leaves):
-            got = saved.get(prefix + path)
-            if got is None or got.shape != np.shape(leaf) or got.dtype != jnp.asarray(leaf).dtype:
-                raise CheckpointIncompatible(
-                    f"checkpoint {step} of {self.run_dir}: {prefix + path} is "
-                    f"{'missing' if got is None else f'{got.dtype}{list(got.shape)}'}, the config expects "
-                    f"{jnp.asarray(leaf).dtype}{list(np.shape(leaf))}")
-            out.append(jnp.asarray(got))
-        return step, jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), out)
+        def in_part(path: str) -> bool:
+            return path == prefix or path.startswith((prefix + "[", prefix + "."))
+
+        step, saved = self._read_leaves(step, in_part)
+        # The part as a checkpoint of its own, so the whole-state restore's check applies to it.
+        manifest = {"leaves": [{"path": path[len(prefix):], "shape": list(a.shape), "dtype": str(a.dtype)}
+                               for path, a in saved.items()]}
+        items = {f"leaf_{i:05d}": a for i, a in enumerate(saved.values())}
+        try:
+            return step, from_saveable(items, manifest, template)
+        except CheckpointIncompatible as err:
+            raise CheckpointIncompatible(f"checkpoint {step} of {self.run_dir}, {prefix}: {err}") from None
 
     def close(self) -> None:
         if self._orbax is not None:

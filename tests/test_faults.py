@@ -25,7 +25,7 @@ import jax
 import numpy as np
 import pytest
 
-from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer
+from icarus_jax.checkpoint import CheckpointError, CheckpointIncompatible, TrainCheckpointer
 from icarus_jax.runfiles import CHECKSUMS, DiskError
 from icarus_jax.runlock import LOCK_NAME, RunLock
 
@@ -296,6 +296,9 @@ def test_run_killed_before_its_policy_folder_exports_from_its_checkpoints(refere
     assert meta["iteration"] == ITERS and meta["source"] == "checkpoint"
     for x, y in zip(jax.tree_util.tree_leaves(final), jax.tree_util.tree_leaves(params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    wider = jax.tree_util.tree_map(lambda x: np.zeros(np.shape(x) + (2,), np.asarray(x).dtype), params)
+    with pytest.raises(CheckpointIncompatible, match=rf"checkpoint {ITERS} of .*, \.params: .*checkpoint shape"):
+        TrainCheckpointer(run).restore_part(wider, ".params")  # a template of other shapes is refused
     older = TrainCheckpointer(run).steps()[0]
     _, params_older, meta = load_policy(run / "checkpoints" / str(older))
     assert meta["iteration"] == older < ITERS

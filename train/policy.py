@@ -49,13 +49,21 @@ def save_policy(directory: str | os.PathLike, params: Params, config: TrainConfi
     return directory
 
 
+def _policy_folder(path: Path) -> Path | None:
+    """The policy folder `path` names: itself, else its `best/`, else its `policy/`; or None."""
+    for candidate in (path, path / "best", path / "policy"):
+        if (candidate / POLICY_META).is_file():
+            return candidate
+    return None
+
+
 def _policy_dir(path: Path) -> Path:
     """Resolve a run directory, a `best/` or `policy/` directory, or a policy file to its folder."""
     if path.is_file():
         path = path.parent
-    for candidate in (path, path / "best", path / "policy"):
-        if (candidate / POLICY_META).is_file():
-            return candidate
+    folder = _policy_folder(path)
+    if folder is not None:
+        return folder
     if (path / "config.json").is_file():
         raise CheckpointError(f"{path}: run has no exported policy yet (best/ or policy/) and no "
                               "checkpoint; both are written as training goes on")
@@ -70,8 +78,7 @@ def _checkpoint_of(path: Path) -> tuple[Path, int | None] | None:
         return path.parent.parent, int(path.name)
     if path.name == "checkpoints" and path.is_dir():
         return path.parent, None
-    has_policy = any((c / POLICY_META).is_file() for c in (path, path / "best", path / "policy"))
-    if not has_policy and (path / "checkpoints").is_dir() and (path / "config.json").is_file():
+    if _policy_folder(path) is None and (path / "checkpoints").is_dir() and (path / "config.json").is_file():
         return path, None
     return None
 
