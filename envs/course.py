@@ -20,6 +20,7 @@ MIN_GATE_Z_M = 0.5  # the seed clamps noisy gate centres above this
 BOUNDS_MARGIN_M = 6.0  # how far beyond the course's box the drone may stray
 CEILING_MARGIN_M = 6.0
 PARKED_Z_M = -10.0  # unused gate slots are parked under the floor
+_TURN_BIAS_STREAM = 0x7B1A5  # folds a course's mean-turn draw out of its key
 
 # Track Alpha: the fixed evaluation course of the seed's harness.
 TRACK_ALPHA_N_GATES = 10
@@ -104,9 +105,13 @@ def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
     # straight: along +x; slalom: alternating y offsets; both face +x.
     straight = jnp.stack([stage.spacing * (i + 1), zeros, height], -1)
     slalom = straight.at[:, 1].set(stage.lateral_m * jnp.where(i % 2 == 0, 1.0, -1.0))
-    # random: a walk of `spacing` steps turning up to `max_turn_deg` per gate.
+    # random: a walk of `spacing` steps turning up to `max_turn_deg` per gate about the course's
+    # mean turn, drawn once per course within +-`turn_bias_deg` (arcs and circles both ways). Its
+    # key is folded out of the course's, so courses without a bias draw as they always have.
     max_turn = stage.max_turn_deg * jnp.pi / 180
     turns = jax.random.uniform(k_turn, (max_gates,), minval=-max_turn, maxval=max_turn)
+    bias = jax.random.uniform(jax.random.fold_in(key, _TURN_BIAS_STREAM), (), minval=-1.0, maxval=1.0)
+    turns = turns + bias * stage.turn_bias_deg * jnp.pi / 180
     heading = jnp.cumsum(turns.at[0].set(turns[0] * 0.5))
     steps = stage.spacing * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)
     walk = jnp.cumsum(steps, axis=0) + jnp.array([0.0, 0.0, 1.0]) * stage.height

@@ -7,6 +7,15 @@ calls it once per env step (the seed's rule) or once per iteration with the iter
 in time order (`train.step`), and may widen every stage's window to the batch (`widen_windows`),
 so that the promotion test does not depend on how many envs finish per step. A stage whose full
 window falls below a demotion threshold, long enough after its promotion, goes back one stage.
+
+With a difficulty ramp (`ramp_rungs` R > 0), every stage after the first is climbed in R + 1
+rungs: rung r draws its courses at difficulty r / R (`StageTable.ramped`: the previous stage's
+geometry, noise and wind at 0, the stage's own at 1), and a full window at the stage's threshold
+moves to the next rung exactly as a promotion moves to the next stage (new window, speed
+scheduler back to entry); a rung below the stage's own values is climbed once its window reaches
+`ramp_threshold` (or the stage's threshold, if that is lower). Only the last rung, the stage's
+own values, promotes, at the stage's threshold: the promotion test keeps the seed's meaning. Only episodes of the current stage and rung that started at the
+course start fill the window.
 """
 
 from __future__ import annotations
@@ -36,10 +45,19 @@ class CurriculumState:
     promotions: jax.Array  # () int32
     demotions: jax.Array  # () int32
     speed_progress: jax.Array  # () float32 in [0, 1]: where the scheduler stands in this stage
+    rung: jax.Array  # () int32 the stage's difficulty rung, 0..ramp_rungs (stage 0: always the last)
 
 
-def init_curriculum(table: StageTable, start_stage: int = 0) -> CurriculumState:
-    """A curriculum at `start_stage` with an empty window sized for the largest stage window."""
+def difficulty(state: CurriculumState, ramp_rungs: int) -> jax.Array:
+    """The difficulty (0..1) the current stage's courses are drawn at: rung / ramp_rungs."""
+    if ramp_rungs <= 0:
+        return jnp.ones((), jnp.float32)
+    return state.rung.astype(jnp.float32) / ramp_rungs
+
+
+def init_curriculum(table: StageTable, start_stage: int = 0, ramp_rungs: int = 0) -> CurriculumState:
+    """A curriculum at `start_stage` (its first rung; stage 0 at its own values) with an empty
+    window sized for the largest stage window."""
     # numpy, not jnp: the window size is a shape, and a jnp reduction of the (concrete, closed
     # over) table would be a tracer when init runs inside a jitted `init`/`train` function.
     max_window = int(np.max(np.asarray(table.promotion_window)))
@@ -47,7 +65,8 @@ def init_curriculum(table: StageTable, start_stage: int = 0) -> CurriculumState:
     return CurriculumState(
         stage=jnp.asarray(start_stage, jnp.int32), window=jnp.zeros((max_window,), jnp.float32),
         window_pos=zero, window_count=zero, episodes_total=zero, successes_total=zero,
-        episodes_in_stage=zero, promotions=zero, demotions=zero, speed_progress=jnp.zeros((), jnp.float32))
+        episodes_in_stage=zero, promotions=zero, demotions=zero, speed_progress=jnp.zeros((), jnp.float32),
+        rung=jnp.asarray(ramp_rungs if start_stage == 0 else 0, jnp.int32))
 
 
 def widen_windows(table: StageTable, min_window: int) -> StageTable:
@@ -96,7 +115,9 @@ def scheduled_params(table: StageTable, stage: jax.Array, progress: jax.Array) -
 
 def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array,
                       success: jax.Array, episode_stage: jax.Array | None = None, *,
-                      demotion_threshold: float = 0.0, demotion_patience: float = 1.0) -> CurriculumState:
+                      start_gate: jax.Array | None = None, episode_difficulty: jax.Array | None = None,
+                      ramp_rungs: int = 0, ramp_threshold: float = 1.0, demotion_threshold: float = 0.0,
+                      demotion_patience: float = 1.0) -> CurriculumState:
     """Record the outcomes of the envs that finished (`done`, `success`: (N,) bool, in the order
     they finished), then promote if the full window reaches the stage's threshold. On promotion
     the window and the speed scheduler start over.
@@ -106,16 +127,24 @@ def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array
     earlier stages) out of the current stage's window. Without it, a large batch fills the new
     window within a few steps with the old, easier stage's outcomes and promotes again at once.
 
+    `start_gate` (N,) keeps episodes that started before a later gate out of it too, and
+    `episode_difficulty` (N,) those drawn at another rung of the ramp (`ramp_rungs` and
+    `ramp_threshold`, above).
+
     Demotion (off at `demotion_threshold` 0): once the stage has recorded `demotion_patience`
     windows of its own episodes, a full window whose success rate is below `demotion_threshold`
-    sends the curriculum back one stage, with an empty window and the speed scheduler at the
-    lower stage's entry values.
+    sends the curriculum back one stage (at its own values), with an empty window and the speed
+    scheduler at the lower stage's entry values.
     """
     w = window_size(state, table)
     finished = done.astype(bool)
     n_finished = jnp.sum(finished.astype(jnp.int32))
     n_success = jnp.sum((finished & success.astype(bool)).astype(jnp.int32))
     done = finished if episode_stage is None else finished & (episode_stage == state.stage)
+    if start_gate is not None:
+        done = done & (start_gate == 0)
+    if episode_difficulty is not None:
+        done = done & (episode_difficulty == difficulty(state, ramp_rungs))
     k = jnp.sum(done.astype(jnp.int32))
     rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # order of each finisher among this call's
     keep = done & (rank >= k - w)  # only the last w finishers fit in the window
@@ -129,20 +158,28 @@ def update_curriculum(state: CurriculumState, table: StageTable, done: jax.Array
     rate = success_rate(state, table)
     threshold = table.promotion_threshold[state.stage]
     last = table.n_stages - 1
-    promote = (state.window_count >= w) & (rate >= threshold) & (state.stage < last)
+    full = state.window_count >= w
+    passed = full & (rate >= threshold)
+    top = jnp.asarray(max(ramp_rungs, 0), jnp.int32)
+    # A rung below the stage's own values is climbed at `ramp_threshold` (or the stage's, if lower).
+    climb = full & (rate >= jnp.minimum(threshold, ramp_threshold)) & (state.rung < top)
+    promote = passed & ~climb & (state.rung >= top) & (state.stage < last)
     patience = jnp.maximum(jnp.ceil(demotion_patience * w).astype(jnp.int32), w)
     demote = ((state.stage > 0) & (state.episodes_in_stage >= patience) & (rate < demotion_threshold)
-              & ~promote)
+              & ~passed & ~climb)
     zero = jnp.zeros((), jnp.int32)
 
-    def new_stage(stage, promotions, demotions):
+    def moved_to(stage, rung, promotions, demotions):
         return state.replace(
-            stage=stage, window=jnp.zeros_like(state.window), window_pos=zero, window_count=zero,
-            episodes_in_stage=zero, promotions=promotions, demotions=demotions,
+            stage=stage, rung=rung, window=jnp.zeros_like(state.window), window_pos=zero,
+            window_count=zero, episodes_in_stage=zero, promotions=promotions, demotions=demotions,
             speed_progress=jnp.zeros((), jnp.float32))
 
-    promoted = new_stage(state.stage + 1, state.promotions + 1, state.demotions)
-    demoted = new_stage(state.stage - 1, state.promotions, state.demotions + 1)
+    climbed = moved_to(state.stage, state.rung + 1, state.promotions, state.demotions)
+    promoted = moved_to(state.stage + 1, zero, state.promotions + 1, state.demotions)
+    demoted = moved_to(state.stage - 1, top, state.promotions, state.demotions + 1)
     stayed = state.replace(speed_progress=scheduler_progress(rate, threshold))
-    moved = jax.tree_util.tree_map(lambda a, b: jnp.where(promote, a, b), promoted, demoted)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(promote | demote, a, b), moved, stayed)
+    out = stayed
+    for cond, case in ((climb, climbed), (promote, promoted), (demote, demoted)):  # exclusive
+        out = jax.tree_util.tree_map(lambda a, b, c=cond: jnp.where(c, a, b), case, out)
+    return out

@@ -41,6 +41,12 @@ ACTION_SIZE = 4
 GUST_TAU_S = 1.0  # Ornstein-Uhlenbeck correlation time of gusts
 GUST_SIGMA_FRACTION = 0.3  # gust standard deviation as a fraction of the stage's wind limit
 MEAN_WIND_FRACTION = 0.7  # mean wind is drawn up to this fraction of the limit
+# A start before a later gate k (`start(..., start_gate=k)`): the drone on the segment from gate
+# k-1 to gate k, this fraction of the way along it (uniform), moving toward gate k at up to this
+# fraction of the stage's target speed, level, facing gate k (the stage's heading noise on top).
+ALONG_SEGMENT_FRACTION = (0.1, 0.6)
+ALONG_SPEED_FRACTION = 0.5
+_ALONG_STREAM = 0xA10  # folds the along-course draws out of a start's key (the others unchanged)
 
 
 @struct.dataclass
@@ -49,6 +55,8 @@ class RaceState:
 
     course: Course
     episode_stage: jax.Array  # () int32 stage this course was drawn for
+    difficulty: jax.Array  # () float32 the stage's difficulty ramp the course was drawn at (1: its own)
+    start_gate: jax.Array  # () int32 the gate the episode started before (0: the course start)
     motor_thrust: jax.Array  # (4,) N, after the motor lag
     wind_mean: jax.Array  # (3,) m/s
     gust: jax.Array  # (3,) m/s
@@ -153,12 +161,20 @@ class RacingEnv(Env):
                      done=outcome.done.astype(jnp.float32), metrics=metrics, info=info)
 
     # -- episode starts ------------------------------------------------------------------
-    def start(self, key: jax.Array, stage: jax.Array | int,
-              speed_progress: jax.Array | float = 0.0) -> EpisodeStart:
-        """A fresh episode start of `stage`: its course, wind, dynamics and first observation."""
+    def start(self, key: jax.Array, stage: jax.Array | int, speed_progress: jax.Array | float = 0.0,
+              start_gate: jax.Array | int = 0, difficulty: jax.Array | float = 1.0) -> EpisodeStart:
+        """A fresh episode start of `stage`: its course, wind, dynamics and first observation.
+
+        `difficulty` (0..1) moves the stage's geometry, noise and wind from the previous stage's
+        values to its own (`StageTable.ramped`). `start_gate` k >= 1 starts the episode before
+        gate k instead of at the course start: gates 0..k-1 count as passed, the drone flies
+        between gate k-1 and gate k toward gate k (ALONG_SEGMENT_FRACTION, ALONG_SPEED_FRACTION);
+        k is clipped to the course's last gate.
+        """
         stage = jnp.asarray(stage, jnp.int32)
+        difficulty = jnp.asarray(difficulty, jnp.float32)
         k_course, k_wind_dir, k_wind_mag, k_dyn, k_next = jax.random.split(key, 5)
-        row = self.table.at(stage)
+        row = self.table.ramped(stage, difficulty)
         course = build_gates(row, k_course, self.max_gates, self.track_course,
                              len(self.track.gates) if self.track is not None else 1)
         angle = jax.random.uniform(k_wind_dir, (), minval=-jnp.pi, maxval=jnp.pi)
@@ -166,16 +182,19 @@ class RacingEnv(Env):
         wind_mean = magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle), 0.0])
         dyn_noise = jax.random.uniform(k_dyn, (3,), minval=-1.0, maxval=1.0) * row.dynamics_noise
         dyn = DynamicsScale(mass=1.0 + dyn_noise[0], thrust=1.0 + dyn_noise[1], drag=1.0 + dyn_noise[2])
-        qpos = jnp.concatenate([course.start_pos, yaw_to_quat(course.start_yaw)])
-        qvel = jnp.zeros_like(self._data0.qvel)
+        start_gate = jnp.clip(jnp.asarray(start_gate, jnp.int32), 0, course.n_gates - 1)
+        pos, yaw, vel = self._along_course(jax.random.fold_in(key, _ALONG_STREAM), course, row, start_gate)
+        qpos = jnp.concatenate([pos, yaw_to_quat(yaw)])
+        qvel = jnp.zeros_like(self._data0.qvel).at[:3].set(vel)
         # float32, not a weak Python-float type: the state must keep one aval through `step`, or
         # a jitted step fed its own output traces and compiles a second time.
         hover = jnp.full((4,), self.params.hover_motor_thrust_n, jnp.float32)
         zeros4 = jnp.zeros((4,))
         race = RaceState(
-            course=course, episode_stage=stage, motor_thrust=hover, wind_mean=wind_mean,
+            course=course, episode_stage=stage, difficulty=difficulty, start_gate=start_gate,
+            motor_thrust=hover, wind_mean=wind_mean,
             gust=jnp.zeros((3,)), dyn=dyn, prev_raw=zeros4, prev_applied=zeros4,
-            prev_prev_applied=zeros4, gates_passed=jnp.zeros((), jnp.int32),
+            prev_prev_applied=zeros4, gates_passed=start_gate,
             steps=jnp.zeros((), jnp.int32), steps_since_gate=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros(()), jerk=JerkStats.zero(), gate_speed=jnp.zeros((self.max_gates,)),
             gate_step=jnp.full((self.max_gates,), -1, jnp.int32), key=k_next)
@@ -183,10 +202,31 @@ class RacingEnv(Env):
         obs = self._observe(self._data0.replace(qpos=qpos, qvel=qvel), race, budget)
         return EpisodeStart(qpos=qpos, qvel=qvel, obs=obs, race=race)
 
+    def _along_course(self, key: jax.Array, course: Course, row, start_gate: jax.Array):
+        """(position, yaw, world velocity) of a start before gate `start_gate`: the course's own
+        start for 0, else a point on the segment from the previous gate, moving toward the gate."""
+        k_u, k_speed, k_pos, k_head = jax.random.split(key, 4)
+        prev_gate = course.pos[jnp.maximum(start_gate - 1, 0)]
+        gate = course.pos[start_gate]
+        lo, hi = ALONG_SEGMENT_FRACTION
+        u = jax.random.uniform(k_u, (), minval=lo, maxval=hi)
+        jitter = jax.random.uniform(k_pos, (3,), minval=-1.0, maxval=1.0) * row.start_noise_m
+        pos = prev_gate + u * (gate - prev_gate) + jitter
+        to_gate = gate - pos
+        direction = to_gate / jnp.maximum(jnp.linalg.norm(to_gate), 1e-6)
+        speed = jax.random.uniform(k_speed, ()) * ALONG_SPEED_FRACTION * row.target_speed
+        yaw = jnp.arctan2(direction[1], direction[0]) + jax.random.uniform(
+            k_head, (), minval=-1.0, maxval=1.0) * row.heading_noise_rad
+        along = start_gate > 0
+        return (jnp.where(along, pos, course.start_pos), jnp.where(along, yaw, course.start_yaw),
+                jnp.where(along, speed * direction, 0.0))
+
     def state_from_start(self, start: EpisodeStart, speed_progress: jax.Array | float = 0.0) -> State:
         """The Brax State of an episode about to take its first step from `start`."""
         data = self.restart_data(self._data0, start)
-        outcome = EpisodeOutcome.start(start.race.course.n_gates, start.race.episode_stage, self.max_gates)
+        race = start.race
+        outcome = EpisodeOutcome.start(race.course.n_gates, race.episode_stage, self.max_gates,
+                                       race.start_gate, race.difficulty)
         info = {"speed_progress": jnp.asarray(speed_progress, jnp.float32), "race": start.race,
                 "outcome": outcome, **brax_info(outcome)}
         zero = jnp.zeros((), jnp.float32)
@@ -215,7 +255,7 @@ class RacingEnv(Env):
         data: mjx.Data = state.pipeline_state
         race: RaceState = state.info["race"]
         course = race.course
-        row = table.at(race.episode_stage)
+        row = table.ramped(race.episode_stage, race.difficulty)
         sched = scheduled_params(table, race.episode_stage, state.info["speed_progress"])
         key, k_gust = jax.random.split(race.key)
 
@@ -262,16 +302,20 @@ class RacingEnv(Env):
         success = lap_complete & ~crashed
 
         g = jnp.clip(next_gate, 0, self.max_gates - 1)
+        g_after = jnp.clip(gates_passed, 0, self.max_gates - 1)
         gate_pos = course.pos[g]
         reward, terms = shape_reward(
             self.reward_params, sched, dt_s=dt, passed=passed.astype(jnp.float32),
             is_last=(gates_passed >= course.n_gates).astype(jnp.float32),
             crashed=crashed.astype(jnp.float32), stalled=budget_expired.astype(jnp.float32),
+            terminal=(crashed | success | budget_expired).astype(jnp.float32),
             gates_passed_before=race.gates_passed,
             n_gates=course.n_gates, prev_dist=jnp.linalg.norm(gate_pos - p0),
-            dist=jnp.linalg.norm(gate_pos - p1), drone_pos=p1, velocity=vel, body_x_world=rot[:, 0],
-            gate_pos=gate_pos, gate_yaw=course.yaw[g], gate_size=course.size[g], action=applied,
-            prev_action=prev, prev_prev_action=prev_prev)
+            dist=jnp.linalg.norm(gate_pos - p1), prev_drone_pos=p0, drone_pos=p1, velocity=vel,
+            prev_body_x_world=quat_to_mat(state.pipeline_state.qpos[3:7])[:, 0], body_x_world=rot[:, 0],
+            gate_pos=gate_pos, gate_yaw=course.yaw[g], gate_size=course.size[g],
+            next_gate_pos=course.pos[g_after], next_gate_yaw=course.yaw[g_after],
+            next_gate_size=course.size[g_after], action=applied, prev_action=prev, prev_prev_action=prev_prev)
         reward = jnp.nan_to_num(reward)
 
         speed = jnp.linalg.norm(vel)
@@ -290,6 +334,7 @@ class RacingEnv(Env):
             truncated=time_limit, lap_complete=lap_complete, success=success, episode_steps=steps,
             episode_time_s=(steps * dt).astype(jnp.float32), episode_return=race.episode_return,
             jerk_mean=jerk.mean, jerk_max=jerk.peak, episode_stage=race.episode_stage,
+            episode_difficulty=race.difficulty, start_gate=race.start_gate,
             gate_speed=race.gate_speed, gate_step=race.gate_step)
         return data, race, obs, reward, outcome, terms
 

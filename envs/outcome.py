@@ -31,6 +31,8 @@ class EpisodeOutcome:
     jerk_mean: jax.Array  # () float32 mean action jerk so far
     jerk_max: jax.Array  # () float32 largest action jerk so far
     episode_stage: jax.Array  # () int32 the curriculum stage this episode's course was drawn for
+    episode_difficulty: jax.Array  # () float32 the stage's difficulty ramp (1: the stage's own values)
+    start_gate: jax.Array  # () int32 the gate the episode started before (0: the course start)
     gate_speed: jax.Array  # (max_gates,) m/s at each passage, 0 until passed
     gate_step: jax.Array  # (max_gates,) int32 control step of each passage, -1 until passed
 
@@ -44,15 +46,28 @@ class EpisodeOutcome:
         """Index of the gate the drone flies at (the last one once the lap is complete)."""
         return jnp.minimum(self.gates_passed, self.n_gates - 1)
 
+    @property
+    def budget_expired(self) -> jax.Array:
+        """The episode ended because the gate time budget ran out (a failure, not a time limit)."""
+        return self.timed_out & ~self.truncated
+
+    @property
+    def from_course_start(self) -> jax.Array:
+        """The episode started at the course start (not before a later gate)."""
+        return self.start_gate == 0
+
     @classmethod
-    def start(cls, n_gates: jax.Array, episode_stage: jax.Array, max_gates: int) -> "EpisodeOutcome":
+    def start(cls, n_gates: jax.Array, episode_stage: jax.Array, max_gates: int,
+              start_gate: jax.Array | int = 0, difficulty: jax.Array | float = 1.0) -> "EpisodeOutcome":
         """The outcome of an episode that has not taken a step yet (courses of `max_gates` slots)."""
-        zero_b, zero_f, zero_i = jnp.zeros((), bool), jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32)
+        zero_b, zero_f = jnp.zeros((), bool), jnp.zeros((), jnp.float32)
+        start_gate = jnp.asarray(start_gate, jnp.int32)
         return cls(
-            gates_passed=zero_i, n_gates=jnp.asarray(n_gates, jnp.int32), crashed=zero_b,
+            gates_passed=start_gate, n_gates=jnp.asarray(n_gates, jnp.int32), crashed=zero_b,
             timed_out=zero_b, truncated=zero_b, lap_complete=zero_b, success=zero_b,
-            episode_steps=zero_i, episode_time_s=zero_f, episode_return=zero_f, jerk_mean=zero_f,
-            jerk_max=zero_f, episode_stage=jnp.asarray(episode_stage, jnp.int32),
+            episode_steps=jnp.zeros((), jnp.int32), episode_time_s=zero_f, episode_return=zero_f,
+            jerk_mean=zero_f, jerk_max=zero_f, episode_stage=jnp.asarray(episode_stage, jnp.int32),
+            episode_difficulty=jnp.asarray(difficulty, jnp.float32), start_gate=start_gate,
             gate_speed=jnp.zeros((max_gates,), jnp.float32),
             gate_step=jnp.full((max_gates,), -1, jnp.int32))
 

@@ -1,11 +1,19 @@
 """The RacingRewardShaper: eight modular reward terms, each a pure function of arrays.
 
 The formulas are the seed's (`shared/seed/inside-the-training-loop.txt`), plus a ninth named
-term, `stall`, charged when the gate-time budget expires (off by default: the seed truncated
-those episodes, which made stalling free). Dense terms are rates
+term, `stall`, charged when the gate-time budget expires (the seed truncated those episodes,
+which made stalling free). Dense terms are rates
 per second of flight: the shaper multiplies them by the control period, so changing the control
 rate does not change what a second of good flying earns. Event terms (gate, crash) are per event.
 `shape_reward` returns the total and every term by name, for `reward/<name>` logging.
+
+The two bonuses that depend on where the drone is rather than on how it moves (gate proximity
+and heading alignment) come in two forms (`RewardParams.bonus_form`): the seed's, a rate paid at
+every step ("rate"), or the difference of that same formula used as a potential,
+Phi(s') - Phi(s), with Phi = 0 once an episode has terminated ("potential", Ng, Harada & Russell
+1999). The rate form pays a drone for holding still in front of a gate; the potential form pays
+only for moving to where the formula is higher, sums to -Phi(start) over any episode that ends
+by a crash, a lap or a budget expiry, and so cannot change which way of flying is best.
 """
 
 from __future__ import annotations
@@ -44,6 +52,8 @@ class RewardParams:
     # the budget runs out costs nothing while a crash costs ~10, and the GPU sweep of session 2
     # learned to hover after promotions; whether a penalty fixes that is not measured yet.
     stall_penalty: float = 0.0
+    # "rate": proximity and heading paid per second, the seed's form; "potential": their change.
+    bonus_form: str = struct.field(pytree_node=False, default="rate")
 
 
 @struct.dataclass
@@ -136,14 +146,57 @@ def scaled_crash_penalty(base_crash_penalty: float, gates_passed: jax.Array, tot
     return base_crash_penalty * fraction
 
 
+BONUS_FORMS = ("rate", "potential")
+POTENTIAL_TERMS = ("proximity", "heading")  # the terms `bonus_form` switches
+
+
+def potential_difference(phi_before: jax.Array, phi_after: jax.Array, terminal: jax.Array) -> jax.Array:
+    """Phi(s') - Phi(s), with Phi(s') = 0 when the step ended the episode by a termination."""
+    return jnp.where(terminal > 0, 0.0, phi_after) - phi_before
+
+
+def _proximity_phi(p: RewardParams, pos, gate_pos, gate_yaw, gate_size) -> jax.Array:
+    return gate_proximity_bonus(pos, gate_pos, gate_yaw, gate_size, p.w_proximity, p.approach_range)
+
+
+def _proximity(p: RewardParams, s: ScheduledParams, x: SimpleNamespace) -> jax.Array:
+    """The seed's aperture Gaussian on the approach side: per second ("rate"), or its change."""
+    if p.bonus_form == "potential":
+        return potential_difference(
+            _proximity_phi(p, x.prev_drone_pos, x.gate_pos, x.gate_yaw, x.gate_size),
+            _proximity_phi(p, x.drone_pos, x.next_gate_pos, x.next_gate_yaw, x.next_gate_size), x.terminal)
+    return x.dt_s * _proximity_phi(p, x.drone_pos, x.gate_pos, x.gate_yaw, x.gate_size)
+
+
+def _heading(p: RewardParams, s: ScheduledParams, x: SimpleNamespace) -> jax.Array:
+    """Cosine of the body's forward axis to the next gate: per second ("rate"), or its change."""
+    if p.bonus_form == "potential":
+        return potential_difference(
+            heading_alignment(x.prev_body_x_world, x.prev_drone_pos, x.gate_pos, p.w_heading),
+            heading_alignment(x.body_x_world, x.drone_pos, x.next_gate_pos, p.w_heading), x.terminal)
+    return x.dt_s * heading_alignment(x.body_x_world, x.drone_pos, x.gate_pos, p.w_heading)
+
+
+def _crash(p: RewardParams, s: ScheduledParams, x: SimpleNamespace) -> jax.Array:
+    """Minus the seed's scaled crash penalty, on the step of a crash."""
+    return -x.crashed * scaled_crash_penalty(p.base_crash_penalty, x.gates_passed_before, x.n_gates, x.speed,
+                                             p.crash_speed_scale, p.crash_progress_discount, p.min_penalty_fraction)
+
+
+def _stall(p: RewardParams, s: ScheduledParams, x: SimpleNamespace) -> jax.Array:
+    """Minus stall_penalty x a zero-speed crash's penalty, when the gate time budget expires."""
+    return -x.stalled * p.stall_penalty * scaled_crash_penalty(
+        p.base_crash_penalty, x.gates_passed_before, x.n_gates, jnp.zeros(()), p.crash_speed_scale,
+        p.crash_progress_discount, p.min_penalty_fraction)
+
+
 # The terms, in the order they are summed and logged (`reward/<name>`): the one list of their names.
 # Each reads the step's inputs (`shape_reward`'s arguments, plus the drone's speed) as `x`.
 _TERMS: dict[str, Callable[[RewardParams, ScheduledParams, SimpleNamespace], jax.Array]] = {
     "gate_pass": lambda p, s, x: gate_passage_reward(x.passed, x.is_last, p.w_gate, p.lap_bonus),
     "progress": lambda p, s, x: progress_reward(x.prev_dist, x.dist, p.w_progress),
-    "proximity": lambda p, s, x: x.dt_s * gate_proximity_bonus(
-        x.drone_pos, x.gate_pos, x.gate_yaw, x.gate_size, p.w_proximity, p.approach_range),
-    "heading": lambda p, s, x: x.dt_s * heading_alignment(x.body_x_world, x.drone_pos, x.gate_pos, p.w_heading),
+    "proximity": _proximity,
+    "heading": _heading,
     "vel_align": lambda p, s, x: x.dt_s * velocity_alignment_reward(
         x.velocity, x.drone_pos, x.gate_pos, s.w_vel_align, p.min_speed, p.speed_scale_max),
     "speed": lambda p, s, x: x.dt_s * progressive_speed_reward(
@@ -151,33 +204,36 @@ _TERMS: dict[str, Callable[[RewardParams, ScheduledParams, SimpleNamespace], jax
         s.min_forward_speed),
     "smoothness": lambda p, s, x: x.dt_s * smoothness_penalty(
         x.action, x.prev_action, x.prev_prev_action, p.w_action_change, p.w_jerk),
-    "crash": lambda p, s, x: -x.crashed * scaled_crash_penalty(
-        p.base_crash_penalty, x.gates_passed_before, x.n_gates, x.speed, p.crash_speed_scale,
-        p.crash_progress_discount, p.min_penalty_fraction),
-    "stall": lambda p, s, x: -x.stalled * p.stall_penalty * scaled_crash_penalty(
-        p.base_crash_penalty, x.gates_passed_before, x.n_gates, jnp.zeros(()), p.crash_speed_scale,
-        p.crash_progress_discount, p.min_penalty_fraction),
+    "crash": _crash,
+    "stall": _stall,
 }
 REWARD_TERMS = tuple(_TERMS)
 
 
 def shape_reward(p: RewardParams, s: ScheduledParams, *, dt_s: float, passed: jax.Array,
-                 is_last: jax.Array, crashed: jax.Array, stalled: jax.Array, gates_passed_before: jax.Array,
-                 n_gates: jax.Array, prev_dist: jax.Array, dist: jax.Array, drone_pos: jax.Array,
-                 velocity: jax.Array, body_x_world: jax.Array, gate_pos: jax.Array,
-                 gate_yaw: jax.Array, gate_size: jax.Array, action: jax.Array,
-                 prev_action: jax.Array, prev_prev_action: jax.Array) -> tuple[jax.Array, dict]:
+                 is_last: jax.Array, crashed: jax.Array, stalled: jax.Array, terminal: jax.Array,
+                 gates_passed_before: jax.Array, n_gates: jax.Array, prev_dist: jax.Array,
+                 dist: jax.Array, prev_drone_pos: jax.Array, drone_pos: jax.Array,
+                 velocity: jax.Array, prev_body_x_world: jax.Array, body_x_world: jax.Array,
+                 gate_pos: jax.Array, gate_yaw: jax.Array, gate_size: jax.Array,
+                 next_gate_pos: jax.Array, next_gate_yaw: jax.Array, next_gate_size: jax.Array,
+                 action: jax.Array, prev_action: jax.Array, prev_prev_action: jax.Array) -> tuple[jax.Array, dict]:
     """Total reward and every term by name. Dense terms are scaled by dt_s (rates per second).
 
-    The geometry terms refer to the gate that was next at the start of the step; on the step that
-    passes it, progress is taken against that gate, so passing never looks like moving away.
-    `stalled` (the gate-time budget expired on this step) costs `stall_penalty` times a zero-speed
-    crash's penalty at the same progress.
+    The geometry terms refer to the gate that was next at the start of the step (`gate_*`); on
+    the step that passes it, progress is taken against that gate, so passing never looks like
+    moving away. The potential form of the bonuses (`bonus_form="potential"`) compares the state
+    before the step (`prev_*`, that gate) with the state after it (the gate next after the step,
+    `next_gate_*`), and takes Phi = 0 after a `terminal` step (a crash, a lap, a budget expiry;
+    not the episode step limit, whose value bootstraps). `stalled` (the gate-time budget expired
+    on this step) costs `stall_penalty` times a zero-speed crash's penalty at the same progress.
     """
     step = dict(locals())  # exactly the arguments: the terms read them by name
     x = SimpleNamespace(**step, speed=jnp.linalg.norm(velocity))
     terms = {name: term(p, s, x) for name, term in _TERMS.items()}
-    # After a crash only the penalty counts: no progress or bonus for flying into a frame.
-    terms = {k: v if k == "crash" else jnp.where(crashed > 0, 0.0, v) for k, v in terms.items()}
+    # After a crash only the penalty counts: no progress or bonus for flying into a frame. (A
+    # potential term already paid its -Phi there: zeroing it would keep what it had earned.)
+    keep = {"crash"} | (set(POTENTIAL_TERMS) if p.bonus_form == "potential" else set())
+    terms = {k: v if k in keep else jnp.where(crashed > 0, 0.0, v) for k, v in terms.items()}
     total = sum(terms.values())
     return total, terms

@@ -39,7 +39,8 @@ class StageConfig:
     layout: str = "straight"  # "straight" | "slalom" | "random" | "circle" | "track"
     spacing: float = 5.0  # m between consecutive gates (circle: the radius is derived from it)
     lateral_m: float = 0.0  # slalom: the gates' alternating y offset
-    max_turn_deg: float = 0.0  # random: the walk's largest turn per gate
+    max_turn_deg: float = 0.0  # random: the walk's largest turn per gate about the course's mean turn
+    turn_bias_deg: float = 0.0  # random: each course's mean turn per gate, uniform +- this (sustained turns)
     height: float = 2.0  # m, nominal gate-centre altitude
     gate_size: float = 1.0  # m, square aperture side
     # per-reset randomization
@@ -76,6 +77,7 @@ class StageConfig:
         need(self.layout in {l.name.lower() for l in Layout}, "layout", "straight|slalom|random|circle|track")
         need(self.spacing > 0, "spacing", "> 0")
         need(0 <= self.max_turn_deg <= 180, "max_turn_deg", "in [0, 180] degrees")
+        need(0 <= self.turn_bias_deg <= 90, "turn_bias_deg", "in [0, 90] degrees")
         need(self.height >= 0.5, "height", ">= 0.5 m")
         need(self.gate_size > 0.3, "gate_size", "> 0.3 m")
         for f in ("pos_noise_xy", "pos_noise_z", "yaw_noise_deg", "size_noise", "heading_noise_deg",
@@ -92,7 +94,7 @@ class StageConfig:
 
 # The seed's three stages: 3 straight gates with little noise; 5 slalom gates with +-0.5 m jitter,
 # +-15 deg heading noise and 2 m/s gusts; 10 random gates with full randomization (70% to promote).
-DEFAULT_STAGES: tuple[StageConfig, ...] = (
+SEED_STAGES: tuple[StageConfig, ...] = (
     StageConfig(
         n_gates=3, layout="straight", spacing=5.0, height=2.0, gate_size=1.0,
         pos_noise_xy=0.3, pos_noise_z=0.1, yaw_noise_deg=10.0,
@@ -120,10 +122,24 @@ DEFAULT_STAGES: tuple[StageConfig, ...] = (
 )
 
 
+# The default stages are the seed's, except that the last one also draws sustained turns both
+# ways: each course turns by a mean of up to 36 deg a gate (Track Alpha's turn), the seed's
+# +-40 deg on top. The seed's last stage turns +-40 deg at random, so its courses almost never
+# turn one way for long: policies trained on them crashed at Track Alpha's 4th gate.
+DEFAULT_STAGES: tuple[StageConfig, ...] = SEED_STAGES[:2] + (dataclasses.replace(SEED_STAGES[2], turn_bias_deg=36.0),)
+
+
 # StageConfig fields the table holds in radians, as `<name>_rad`: converted on the host in float64.
 # (max_turn_deg stays in degrees: the course converts it inside jit, in float32, as it always has;
 # a float64 conversion here would move random courses by a float32 ulp.)
 TABLE_RADIANS = ("yaw_noise_deg", "heading_noise_deg")
+
+
+# The fields a stage's difficulty ramp moves from the previous stage's values to its own (its
+# course geometry, noise and wind); the others (gate count, layout, spacing, height, aperture,
+# promotion, smoothing, reward pressure) are the stage's own from its first episode.
+RAMP_FIELDS = ("lateral_m", "max_turn_deg", "turn_bias_deg", "pos_noise_xy", "pos_noise_z", "yaw_noise_deg",
+               "size_noise", "heading_noise_deg", "start_noise_m", "wind_max_mps", "dynamics_noise")
 
 
 def table_field(name: str) -> str:
@@ -156,6 +172,18 @@ class StageTable:
         """The row of one stage (a traced int is fine): every field becomes a scalar."""
         return jax.tree_util.tree_map(lambda x: x[stage], self)
 
+    def ramped(self, stage: jax.Array, difficulty: jax.Array | float = 1.0) -> "StageTable":
+        """The row of `stage` with its RAMP_FIELDS moved `difficulty` (0..1) of the way from the
+        previous stage's values to its own: 0 is the previous stage's geometry, noise and wind on
+        this stage's course, 1 is exactly the stage's own row (stage 0 has no previous stage)."""
+        row = self.at(stage)
+        prev = self.at(jnp.maximum(stage - 1, 0))
+        difficulty = jnp.asarray(difficulty, jnp.float32)
+        own = difficulty >= 1.0  # exactly the stage's values, not a lerp's rounding of them
+        moved = {f: jnp.where(own, getattr(row, f), getattr(prev, f) + (getattr(row, f) - getattr(prev, f)) * difficulty)
+                 for f in (table_field(name) for name in RAMP_FIELDS)}
+        return row.replace(**moved)
+
 
 def stack_stages(stages: tuple[StageConfig, ...]) -> StageTable:
     """Validate the stages and stack them into a StageTable."""
@@ -169,7 +197,8 @@ def stack_stages(stages: tuple[StageConfig, ...]) -> StageTable:
 # Named stage sets a config can pick (`TrainConfig.stages`).
 STAGE_SETS: dict[str, tuple[StageConfig, ...]] = {
     "default": DEFAULT_STAGES,
-    "stage0": DEFAULT_STAGES[:1],  # only the first stage: quick learning checks
+    "seed": SEED_STAGES,
+    "stage0": SEED_STAGES[:1],  # only the first stage: quick learning checks
 }
 
 

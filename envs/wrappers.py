@@ -9,7 +9,12 @@
   the resets beyond that. With `stage_mix` > 0, each pool entry is instead, with that
   probability, a start of an earlier stage (uniform among them): old skills keep being trained
   after a promotion, and those episodes' outcomes never fill the current stage's window (their
-  `episode_stage` differs).
+  `episode_stage` differs). With `start_along` > 0, that fraction of the entries starts before a
+  random later gate of its course instead of at the course start (Song et al. 2021; Swift,
+  Kaufmann et al. 2023): the gates after the first are practised without first flying the ones
+  before them. Their outcomes say where they started (`start_gate`) and never fill the window.
+  Every entry of the current stage is drawn at the curriculum's difficulty (`refresh`); mixed-in
+  earlier stages at their own values.
 - `PeriodicRefresh`: the pool redrawn by the step itself, for trainers that do not call
   `refresh` (Brax's own PPO).
 - `FreezeOnDone` (evaluation): a finished episode holds its terminal state, so the last state of
@@ -36,6 +41,7 @@ POOL_MIN_FRACTION = 4
 POOL_EPISODE_STEPS = 128
 _POOL_STREAM = 0x5EED  # folds the pool's key out of the first env's, apart from its own draws
 _MIX_STREAM = 0x313  # folds the stage-mix draws out of a refresh's key (the starts' draws unchanged)
+_ALONG_STREAM = 0xA11  # likewise the along-course starts' draws
 
 
 @struct.dataclass
@@ -44,6 +50,7 @@ class ResetPool:
 
     starts: EpisodeStart  # (P, ...) drawn for `stage` (or earlier ones, mixed in) at `speed_progress`
     stage: jax.Array  # () int32 the curriculum stage the pool was drawn for
+    difficulty: jax.Array  # () float32 the stage's difficulty it was drawn at
     used: jax.Array  # () int32 resets taken from this pool since it was drawn
     key: jax.Array  # the next refresh's draw
 
@@ -69,29 +76,36 @@ class AutoResetWrapper(Wrapper):
     from a pool of starts of the current stage. `State.info[POOL_KEY]` holds the pool (its leaves
     are not batched), `info["final_obs"]` the observation before any reset (for bootstrapping)."""
 
-    def __init__(self, env: RacingEnv, pool_size: int, stage_mix: float = 0.0):
+    def __init__(self, env: RacingEnv, pool_size: int, stage_mix: float = 0.0, start_along: float = 0.0):
         super().__init__(env)
         if pool_size < 1:
             raise ValueError(f"pool_size={pool_size}: must be >= 1")
         if not 0.0 <= stage_mix < 1.0:
             raise ValueError(f"stage_mix={stage_mix}: must be in [0, 1)")
+        if not 0.0 <= start_along < 1.0:
+            raise ValueError(f"start_along={start_along}: must be in [0, 1)")
         self.pool_size = int(pool_size)
         self.stage_mix = float(stage_mix)
+        self.start_along = float(start_along)
         self._step = jax.vmap(env.step)
 
     def reset(self, rng: jax.Array, stage: jax.Array | int = 0,
-              speed_progress: jax.Array | float = 0.0) -> State:
-        """`rng` (B, 2): one fresh episode per env of `stage`, and a pool drawn for it."""
-        state = jax.vmap(lambda k: self.env.reset(k, stage, speed_progress))(rng)
+              speed_progress: jax.Array | float = 0.0, difficulty: jax.Array | float = 1.0) -> State:
+        """`rng` (B, 2): one fresh episode per env of `stage` from the course start, and a pool
+        drawn for it."""
+        state = jax.vmap(lambda k: self.env.state_from_start(
+            self.env.start(k, stage, speed_progress, 0, difficulty), speed_progress))(rng)
         key = jax.random.fold_in(rng[0], _POOL_STREAM)
-        pool = self._draw(key, stage, speed_progress)
+        pool = self._draw(key, stage, speed_progress, difficulty)
         info = {**state.info, "final_obs": state.obs, POOL_KEY: pool}
         return state.replace(info=info)
 
-    def refresh(self, state: State, stage: jax.Array | int, speed_progress: jax.Array | float) -> State:
-        """A new pool for `stage`, and `speed_progress` for every env (once per iteration)."""
+    def refresh(self, state: State, stage: jax.Array | int, speed_progress: jax.Array | float,
+                difficulty: jax.Array | float = 1.0) -> State:
+        """A new pool for `stage` at `difficulty`, and `speed_progress` for every env (once per
+        iteration)."""
         info = dict(state.info)
-        info[POOL_KEY] = self._draw(info[POOL_KEY].key, stage, speed_progress)
+        info[POOL_KEY] = self._draw(info[POOL_KEY].key, stage, speed_progress, difficulty)
         info["speed_progress"] = jnp.broadcast_to(jnp.asarray(speed_progress, jnp.float32),
                                                   info["speed_progress"].shape)
         return state.replace(info=info)
@@ -113,19 +127,31 @@ class AutoResetWrapper(Wrapper):
         return nxt.replace(pipeline_state=_where(done, restarted, nxt.pipeline_state),
                            obs=_where(done, start.obs, nxt.obs), info=info)
 
-    def _draw(self, key: jax.Array, stage, speed_progress) -> ResetPool:
+    def _draw(self, key: jax.Array, stage, speed_progress, difficulty=1.0) -> ResetPool:
         stage = jnp.asarray(stage, jnp.int32)
+        difficulty = jnp.asarray(difficulty, jnp.float32)
         key, k_draw = jax.random.split(key)
         keys = jax.random.split(k_draw, self.pool_size)
-        if self.stage_mix > 0:  # settled when building: without mixing, the program is unchanged
+        stages = jnp.full((self.pool_size,), stage)
+        difficulties = jnp.full((self.pool_size,), difficulty)
+        # Each option is settled when building: without it, the program is unchanged.
+        if self.stage_mix > 0:
             k_pick, k_which = jax.random.split(jax.random.fold_in(k_draw, _MIX_STREAM))
             mixed = (jax.random.uniform(k_pick, (self.pool_size,)) < self.stage_mix) & (stage > 0)
             earlier = jax.random.randint(k_which, (self.pool_size,), 0, jnp.maximum(stage, 1))
             stages = jnp.where(mixed, earlier, stage)
-            starts = jax.vmap(lambda k, s: self.env.start(k, s, speed_progress))(keys, stages)
-        else:
-            starts = jax.vmap(lambda k: self.env.start(k, stage, speed_progress))(keys)
-        return ResetPool(starts=starts, stage=stage,
+            difficulties = jnp.where(mixed, 1.0, difficulty)
+        start_gates = jnp.zeros((self.pool_size,), jnp.int32)
+        if self.start_along > 0:
+            k_pick, k_gate = jax.random.split(jax.random.fold_in(k_draw, _ALONG_STREAM))
+            along = jax.random.uniform(k_pick, (self.pool_size,)) < self.start_along
+            n_gates = self.env.table.n_gates[stages]
+            # uniform over gates 1 .. n-1 (none on a one-gate course)
+            later = 1 + jnp.floor(jax.random.uniform(k_gate, (self.pool_size,)) * (n_gates - 1)).astype(jnp.int32)
+            start_gates = jnp.where(along & (n_gates > 1), jnp.minimum(later, n_gates - 1), 0)
+        starts = jax.vmap(lambda k, s, g, d: self.env.start(k, s, speed_progress, g, d))(
+            keys, stages, start_gates, difficulties)
+        return ResetPool(starts=starts, stage=stage, difficulty=difficulty,
                          used=jnp.zeros((), jnp.int32), key=key)
 
 
@@ -156,7 +182,8 @@ class PeriodicRefresh(Wrapper):
         clock = info.pop("refresh_clock")  # unbatched: kept away from the vmapped env
         state = jax.lax.cond(
             (clock > 0) & (clock % self.every == 0),
-            lambda s: self.env.refresh(s, s.info[POOL_KEY].stage, self.speed_progress), lambda s: s,
+            lambda s: self.env.refresh(s, s.info[POOL_KEY].stage, self.speed_progress,
+                                       s.info[POOL_KEY].difficulty), lambda s: s,
             state.replace(info=info))
         state = self.env.step(state, action)
         return state.replace(info={**state.info, "refresh_clock": clock + 1})

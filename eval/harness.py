@@ -56,7 +56,7 @@ from icarus_jax.envs.course import (
     TRACK_ALPHA_GATE_SIZE_M, TRACK_ALPHA_HEIGHT_M, TRACK_ALPHA_N_GATES, TRACK_ALPHA_RADIUS_M)
 from icarus_jax.envs.drone import DroneParams, DynamicsScale
 from icarus_jax.envs.env import RacingEnv
-from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig
+from icarus_jax.envs.stages import SEED_STAGES, StageConfig
 from icarus_jax.envs.tracks import Track, TrackNoise, is_track_alpha, load_track, track_hash, track_stage
 
 HARNESS_VERSION = "1.0"
@@ -83,7 +83,7 @@ TRACK_ALPHA_STAGE = StageConfig(
     gate_time_budget_entry=float(GATE_TIME_BUDGET_STEPS),
     gate_time_budget_target=float(GATE_TIME_BUDGET_STEPS),
 )
-RANDOM_COURSE_STAGE = DEFAULT_STAGES[-1]
+RANDOM_COURSE_STAGE = SEED_STAGES[-1]  # the seed's last stage, whatever training's stages are
 # Any other track is evaluated with Track Alpha's per-seed randomization (its gates fixed).
 TRACK_EVAL_NOISE = TrackNoise(start_m=TRACK_ALPHA_STAGE.start_noise_m,
                               heading_deg=TRACK_ALPHA_STAGE.heading_noise_deg,
@@ -166,8 +166,8 @@ class MaxRandomizationEnv(RacingEnv):
     they were drawn on, and the mean wind to the stage's wind limit in its drawn direction.
     """
 
-    def start(self, key, stage, speed_progress=0.0):
-        start = super().start(key, stage, speed_progress)
+    def start(self, key, stage, speed_progress=0.0, start_gate=0, difficulty=1.0):
+        start = super().start(key, stage, speed_progress, start_gate, difficulty)
         race = start.race
         row = self.table.at(race.episode_stage)
 
@@ -213,7 +213,14 @@ def _stage_spec(stage: StageConfig) -> dict[str, Any]:
     spec = dataclasses.asdict(stage)
     lateral_m, max_turn_deg = spec.pop("lateral_m"), spec.pop("max_turn_deg")
     spec["lateral"] = max_turn_deg if stage.layout == "random" else lateral_m
+    for name in _FIELDS_SINCE_1_0:  # fields added after 1.0 enter the hash only when they are used
+        if spec[name] == _STAGE_DEFAULTS[name]:
+            del spec[name]
     return spec
+
+
+_FIELDS_SINCE_1_0 = ("turn_bias_deg",)
+_STAGE_DEFAULTS = {f.name: f.default for f in dataclasses.fields(StageConfig)}
 
 
 def _hash_json(obj: Any) -> str:

@@ -19,9 +19,9 @@ from icarus_jax.errors import ConfigError, field_checker
 class TrainConfig:
     # run
     total_steps: int = 200_000_000  # env steps over all envs
-    seed: int = 0
+    seed: int = 0  # draws the initial parameters, the env batch and every course, wind and action sample
     # environment
-    num_envs: int = 8192
+    num_envs: int = 8192  # races run in parallel
     action_mode: str = "ctbr"  # "ctbr" (collective thrust + body rates) or "motors"
     stages: str = "default"  # named stage set (envs.stages)
     track: str = ""  # a built-in track name or track file: a final stage on it after the stages
@@ -32,29 +32,35 @@ class TrainConfig:
     demotion_threshold: float = 0.05  # a full window below this success rate demotes (0: never)
     demotion_patience: float = 10.0  # windows of a stage's own episodes before it can demote
     stage_mix: float = 0.0  # fraction of reset-pool starts drawn from earlier stages
+    start_along: float = 0.5  # fraction of reset-pool starts placed before a random later gate
+    ramp_rungs: int = 4  # rungs of each later stage's difficulty ramp from the previous stage (0: none)
+    ramp_threshold: float = 1.0  # window success that climbs a rung below the stage's own values (or the stage's threshold, if lower)
+    start_stage: int = 0  # the curriculum stage training starts in
+    init: str = ""  # start from this policy's parameters (a run, policy folder, checkpoint or "pretrained")
     # PPO
-    unroll_length: int = 32
-    num_minibatches: int = 8
-    update_epochs: int = 4
-    learning_rate: float = 3e-4
+    unroll_length: int = 32  # env steps per env per iteration
+    num_minibatches: int = 8  # gradient steps per epoch (each on 1/this of the iteration's samples)
+    update_epochs: int = 4  # passes over the iteration's samples
+    learning_rate: float = 3e-4  # Adam
     lr_schedule: str = "constant"  # "constant" or "linear" (to 0 at total_steps)
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    ent_coef: float = 0.005
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    hidden: tuple[int, ...] = (256, 256)
-    init_log_std: float = -0.5
-    reward_scale: float = 1.0
+    gamma: float = 0.99  # discount per control step
+    gae_lambda: float = 0.95  # GAE's lambda
+    clip_eps: float = 0.2  # PPO's ratio clip
+    ent_coef: float = 0.005  # entropy bonus weight
+    vf_coef: float = 0.5  # value loss weight
+    max_grad_norm: float = 0.5  # global gradient-norm clip
+    hidden: tuple[int, ...] = (256, 256)  # tanh MLP widths of the policy and the value network
+    init_log_std: float = -0.5  # initial log std of the policy's Gaussian (before the tanh squash)
+    reward_scale: float = 1.0  # rewards are multiplied by this before GAE
     stall_penalty: float = 0.0  # x a zero-speed crash's penalty when the gate-time budget expires
-    normalize_advantage: bool = True
+    bonus_form: str = "rate"  # proximity and heading bonuses: "rate" (the seed's) or "potential"
+    normalize_advantage: bool = True  # advantages to zero mean, unit std per minibatch
     # host loop
     iterations_per_chunk: int = 10  # train iterations per compiled call (one progress update)
-    checkpoint_every_chunks: int = 10
-    keep_checkpoints: int = 3
+    checkpoint_every_chunks: int = 10  # a checkpoint every this many chunks (and at the end or a stop)
+    keep_checkpoints: int = 3  # newest checkpoints kept
     eval_every_chunks: int = 20  # 0 disables periodic Track Alpha evaluation
-    eval_episodes: int = 100
+    eval_episodes: int = 100  # episodes per evaluation set (benchmark and each validation set)
     devices: str = "1"  # "1" or "all": shard the env batch over local devices
 
     @property
@@ -90,6 +96,10 @@ class TrainConfig:
         need(0 <= self.demotion_threshold < 1, "demotion_threshold", "in [0, 1) (0 disables)")
         need(1 <= self.demotion_patience <= 1000, "demotion_patience", "in [1, 1000] windows")
         need(0 <= self.stage_mix <= 0.9, "stage_mix", "in [0, 0.9]")
+        need(0 <= self.start_along <= 0.9, "start_along", "in [0, 0.9]")
+        need(0 <= self.ramp_rungs <= 16, "ramp_rungs", "in [0, 16] (0: no ramp)")
+        need(0 < self.ramp_threshold <= 1, "ramp_threshold", "in (0, 1]")
+        need(self.start_stage >= 0, "start_stage", ">= 0 (and below the stage count)")
         need(self.unroll_length >= 1, "unroll_length", ">= 1")
         need(self.num_minibatches >= 1, "num_minibatches", ">= 1")
         need(self.steps_per_iteration % self.num_minibatches == 0, "num_minibatches",
@@ -108,6 +118,7 @@ class TrainConfig:
         need(-5 <= self.init_log_std <= 1, "init_log_std", "in [-5, 1]")
         need(self.reward_scale > 0, "reward_scale", "> 0")
         need(0 <= self.stall_penalty <= 10, "stall_penalty", "in [0, 10] (0: stalling is free)")
+        need(self.bonus_form in ("rate", "potential"), "bonus_form", "'rate' or 'potential'")
         need(self.iterations_per_chunk >= 1, "iterations_per_chunk", ">= 1")
         need(self.checkpoint_every_chunks >= 1, "checkpoint_every_chunks", ">= 1")
         need(self.keep_checkpoints >= 1, "keep_checkpoints", ">= 1")
@@ -132,13 +143,25 @@ class TrainConfig:
         return cls(**data)
 
 
+# config.json's key beside the fields: what each --resume changed, in order.
+OVERRIDE_HISTORY = "resume_overrides"
+
+
+def split_run_config(doc: dict[str, Any]) -> tuple["TrainConfig", list]:
+    """A run's config.json document as (its config, unvalidated, and its resume-override history);
+    raises ConfigError or TypeError for a document that is no config."""
+    doc = dict(doc)
+    history = doc.pop(OVERRIDE_HISTORY, [])
+    return TrainConfig.from_json(doc), history if isinstance(history, list) else []
+
+
 # On --resume a flag may change these fields: none changes a shape or a structure in the
 # TrainState, so the run continues from its checkpoint (a longer run, another learning rate or
 # schedule end, other cadences). train.loop.apply_resume_overrides applies them.
 RESUME_OVERRIDABLE = frozenset({
     "total_steps", "max_episode_steps", "update_epochs", "learning_rate", "gamma", "gae_lambda",
     "clip_eps", "ent_coef", "vf_coef", "max_grad_norm", "reward_scale", "stall_penalty",
-    "normalize_advantage",
+    "normalize_advantage", "bonus_form", "start_along", "ramp_threshold",
     "checkpoint_every_chunks", "keep_checkpoints", "eval_every_chunks", "eval_episodes", "devices",
     "promotion_check", "demotion_threshold", "demotion_patience", "stage_mix"})
 # Fixed for the life of a run, each with the reason a resume refuses to change it.
@@ -155,6 +178,9 @@ RESUME_FIXED = {
     "init_log_std": "it only sets the initial policy, which the checkpoint already holds",
     "iterations_per_chunk": "it sets the compiled chunk, whose boundaries checkpoints fall on",
     "promotion_window_per_env": "it sets the curriculum window's shape in the training state",
+    "ramp_rungs": "the curriculum state's rung belongs to its ramp",
+    "start_stage": "it only sets the initial curriculum, which the checkpoint already holds",
+    "init": "it only sets the initial parameters, which the checkpoint already holds",
 }
 
 
@@ -184,8 +210,10 @@ PRESETS: dict[str, TrainConfig] = {
         update_epochs=10, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
         ent_coef=0.01, max_grad_norm=0.5, hidden=(256, 256), iterations_per_chunk=1,
         checkpoint_every_chunks=10, eval_every_chunks=25,
-        # the seed's curriculum rule: 100-episode windows tested at every env step, no demotion
-        promotion_check="step", promotion_window_per_env=0.0, demotion_threshold=0.0, stage_mix=0.0),
+        # the seed's curriculum: its stages, 100-episode windows tested at every env step, no
+        # demotion, no difficulty ramp, every episode from the course start, the seed's rewards
+        stages="seed", promotion_check="step", promotion_window_per_env=0.0, demotion_threshold=0.0,
+        stage_mix=0.0, ramp_rungs=0, start_along=0.0, bonus_form="rate", stall_penalty=0.0),
     # Tiny: finishes in about a minute on a 2-core CPU (tests, CI, the notebook's CI run).
     "smoke": TrainConfig(
         total_steps=64 * 16 * 40, num_envs=64, unroll_length=16, num_minibatches=4, update_epochs=2,
@@ -193,13 +221,13 @@ PRESETS: dict[str, TrainConfig] = {
         eval_every_chunks=0, eval_episodes=8, max_episode_steps=400),
 }
 
-# The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU (session 1
-# measured ~59 s per million env steps there, S at 15.2M steps): 15M env steps, a periodic
-# evaluation every 60 chunks (2.46M steps) so that best/ exists.
+# The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 12M env
+# steps (BENCHMARKS.md, learning reliability: grade S by 6-10M steps on this CPU), a periodic
+# evaluation every 40 chunks (1.6M steps) so that best/ exists and can catch the first S.
 CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=4,
                                              update_epochs=4, iterations_per_chunk=5,
-                                             checkpoint_every_chunks=10, eval_every_chunks=60,
-                                             total_steps=15_000_000)
+                                             checkpoint_every_chunks=10, eval_every_chunks=40,
+                                             total_steps=12_000_000)
 
 
 def resolve_for_backend(config: TrainConfig, preset: str, backend: str,

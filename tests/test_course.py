@@ -531,3 +531,27 @@ def test_circle_layout_with_track_alpha_numbers_is_track_alpha(draw):
         if f.name == "yaw" or f.name == "start_yaw":
             got, want = np.angle(np.exp(1j * got)), np.angle(np.exp(1j * want))
         np.testing.assert_allclose(got, want, atol=1e-4, err_msg=f.name)
+
+
+def test_turn_bias_gives_sustained_turns_both_ways_and_nothing_without_it(draw):
+    # No jitter, a bias of up to 36 deg (Track Alpha's turn per gate): each course turns by one
+    # constant angle at every gate (the first half of it before gate 1), within the bias.
+    bias = 36.0
+    c = draw(_table(n_gates=10, layout="random", max_turn_deg=0.0, turn_bias_deg=bias, yaw_noise_deg=0.0,
+                    pos_noise_xy=0.0, pos_noise_z=0.0), KEYS)
+    yaw = np.unwrap(np.asarray(c.yaw[:, :10]), axis=1)
+    turns = np.diff(yaw, axis=1)  # (keys, 9)
+    np.testing.assert_allclose(turns, turns[:, :1] * np.ones((1, 9)), atol=1e-4)
+    np.testing.assert_allclose(yaw[:, 0], turns[:, 0] / 2, atol=1e-4)
+    assert np.abs(turns).max() <= np.radians(bias) + 1e-5
+    assert (turns[:, 0] > np.radians(18)).any() and (turns[:, 0] < -np.radians(18)).any()  # both ways
+    # Consecutive gates keep the spacing: a constant turn puts them on a circle of radius
+    # spacing / (2 sin(turn / 2)) (Track Alpha: 4.94 m apart at 36 deg, radius 8 m).
+    gaps = np.linalg.norm(np.diff(np.asarray(c.pos[:, :10]), axis=1), axis=-1)
+    np.testing.assert_allclose(gaps, 5.0, atol=1e-4)
+    # Without a bias the draw is the plain random walk as it was before the bias existed: the
+    # last gates of the first three courses, as the version without `turn_bias_deg` drew them.
+    plain = draw(_table(n_gates=10, layout="random", max_turn_deg=40.0), KEYS)
+    np.testing.assert_allclose(np.asarray(plain.pos[:3, 9]), [[29.752073, 33.99903, 1.975176],
+                                                              [45.558907, 4.774687, 2.079767],
+                                                              [48.260002, 2.419219, 2.093989]], atol=1e-5)

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from icarus_jax.envs.curriculum import (
-    init_curriculum, scheduled_params, scheduler_progress, success_rate, update_curriculum)
+    difficulty, init_curriculum, scheduled_params, scheduler_progress, success_rate, update_curriculum)
 from icarus_jax.envs.drone import MAX_RACE_GATES
-from icarus_jax.envs.stages import DEFAULT_STAGES, StageConfig, stack_stages
+from icarus_jax.envs.stages import DEFAULT_STAGES, RAMP_FIELDS, StageConfig, stack_stages, table_field
 
 # The seed: "at 40% success in stage 1, lerp(250, 150, 0.43)": 0.43 = (0.4 - r0) / (0.8 - r0)
 # puts the scheduler's zero at a success rate r0 of about 0.1.
@@ -413,7 +413,7 @@ def test_stages_for_checks_the_fields_that_depend_on_the_stage_set():
     from icarus_jax.envs.stages import stages_for
     from icarus_jax.errors import ConfigError
     assert stages_for(TrainConfig()) == DEFAULT_STAGES
-    with pytest.raises(ConfigError, match=r"^stages='moon': must be one of \['default', 'stage0'\]$"):
+    with pytest.raises(ConfigError, match=r"^stages='moon': must be one of \['default', 'seed', 'stage0'\]$"):
         stages_for(TrainConfig(stages="moon"))
     # The last default stage promotes at 0.7: demotion must stay below every stage's threshold.
     TrainConfig(demotion_threshold=0.75).validate()  # the core alone knows no stages
@@ -421,3 +421,103 @@ def test_stages_for_checks_the_fields_that_depend_on_the_stage_set():
         stages_for(TrainConfig(demotion_threshold=0.75))
     with pytest.raises(ConfigError, match=r"^stages\[0\]\.max_turn_deg=200\.0: must be in \[0, 180\]"):
         stack_stages((StageConfig(max_turn_deg=200.0),))
+
+
+# -- the difficulty ramp inside a stage ------------------------------------------------------
+
+
+def test_ramp_climbs_rung_by_rung_and_promotes_only_from_the_stages_own_values(table):
+    # Stage 1: window 7, threshold 0.8; 2 rungs: difficulty 0, 0.5, 1. Stage 0 has no ramp.
+    rungs = 2
+    state = init_curriculum(table, ramp_rungs=rungs)
+    assert int(state.rung) == rungs and float(difficulty(state, rungs)) == 1.0
+    ones = jnp.ones(7, bool)
+    state = update_curriculum(state, table, jnp.ones(5, bool), jnp.ones(5, bool), ramp_rungs=rungs)
+    assert int(state.stage) == 1 and int(state.rung) == 0 and float(difficulty(state, rungs)) == 0.0
+    seen = []
+    for _ in range(3):  # each full window of successes at the current rung's difficulty moves on
+        d = jnp.full(7, difficulty(state, rungs))
+        state = update_curriculum(state, table, ones, ones, episode_stage=jnp.ones(7, jnp.int32),
+                                  start_gate=jnp.zeros(7, jnp.int32), episode_difficulty=d, ramp_rungs=rungs)
+        seen.append((int(state.stage), int(state.rung), float(difficulty(state, rungs))))
+        assert int(state.window_count) == 0 and float(state.speed_progress) == 0.0
+    assert seen == [(1, 1, 0.5), (1, 2, 1.0), (2, 0, 0.0)]
+    assert int(state.promotions) == 2  # 0 -> 1 and 1 -> 2; the rungs are not promotions
+
+
+def test_only_course_start_episodes_of_the_current_rung_fill_the_window(table):
+    rungs = 2
+    state = init_curriculum(table, start_stage=1, ramp_rungs=rungs)  # rung 0, difficulty 0
+    # 9 successes: 3 started before a later gate, 2 drawn at another rung (stale), 4 count.
+    start_gate = jnp.asarray([0, 2, 0, 1, 0, 0, 3, 0, 0])
+    diff = jnp.asarray([0.0, 0.0, 0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    state = update_curriculum(state, table, jnp.ones(9, bool), jnp.ones(9, bool),
+                              episode_stage=jnp.ones(9, jnp.int32), start_gate=start_gate,
+                              episode_difficulty=diff, ramp_rungs=rungs)
+    assert int(state.window_count) == 4 and int(state.rung) == 0
+    assert int(state.episodes_total) == 9  # every finished episode is still counted overall
+
+
+def test_demotion_goes_back_to_the_lower_stages_own_values(table):
+    rungs = 3
+    state = init_curriculum(table, start_stage=2, ramp_rungs=rungs)
+    for _ in range(2):  # stage 2: window 4; below 0.3 for 2 windows
+        state = update_curriculum(state, table, jnp.ones(4, bool), jnp.zeros(4, bool), ramp_rungs=rungs,
+                                  demotion_threshold=0.3, demotion_patience=2.0)
+    assert int(state.stage) == 1 and int(state.rung) == rungs and float(difficulty(state, rungs)) == 1.0
+
+
+def test_ramped_row_moves_from_the_previous_stage_to_its_own():
+    stages = (StageConfig(n_gates=3, pos_noise_xy=0.3, heading_noise_deg=0.0, wind_max_mps=0.0, gate_size=1.0),
+              StageConfig(n_gates=5, layout="slalom", lateral_m=1.5, pos_noise_xy=0.5, heading_noise_deg=15.0,
+                          wind_max_mps=2.0, gate_size=0.8, target_speed=7.5))
+    table = stack_stages(stages)
+    for d, lateral, noise, heading_deg, wind in ((0.0, 0.0, 0.3, 0.0, 0.0), (0.5, 0.75, 0.4, 7.5, 1.0),
+                                                 (1.0, 1.5, 0.5, 15.0, 2.0)):
+        row = table.ramped(jnp.int32(1), d)
+        assert float(row.lateral_m) == pytest.approx(lateral, abs=1e-6)
+        assert float(row.pos_noise_xy) == pytest.approx(noise, abs=1e-6)
+        assert float(row.heading_noise_rad) == pytest.approx(np.radians(heading_deg), abs=1e-6)
+        assert float(row.wind_max_mps) == pytest.approx(wind, abs=1e-6)
+        # What the ramp does not move is the stage's own from the start.
+        assert int(row.n_gates) == 5 and int(row.layout) == 1
+        assert float(row.gate_size) == pytest.approx(0.8) and float(row.target_speed) == 7.5
+    # At 1 the row is exactly the stage's; stage 0 has nothing before it.
+    own, full = table.at(1), table.ramped(jnp.int32(1), 1.0)
+    for name in (table_field(f) for f in RAMP_FIELDS):
+        assert float(getattr(full, name)) == float(getattr(own, name)), name
+        assert float(getattr(table.ramped(jnp.int32(0), 0.0), name)) == float(getattr(table.at(0), name)), name
+
+
+def test_start_along_puts_a_fraction_of_the_pool_before_later_gates(env):
+    from icarus_jax.envs.wrappers import AutoResetWrapper
+
+    n = 400
+    draw = jax.jit(AutoResetWrapper(env, n, start_along=0.5)._draw)
+    plain = jax.jit(AutoResetWrapper(env, n)._draw)(jax.random.PRNGKey(5), 2, 0.5)
+    assert (np.asarray(plain.starts.race.start_gate) == 0).all()
+    for stage, n_gates in ((0, 3), (2, 10)):
+        pool = draw(jax.random.PRNGKey(5), stage, 0.5)
+        gate = np.asarray(pool.starts.race.start_gate)
+        along = gate > 0
+        assert abs(along.mean() - 0.5) < 4 * np.sqrt(0.25 / n), along.mean()  # binomial(400, 0.5)
+        # Uniform over gates 1 .. n-1: every one of them is drawn, none past the last.
+        assert set(gate[along]) == set(range(1, n_gates))
+        np.testing.assert_array_equal(np.asarray(pool.starts.race.gates_passed), gate)
+        # The courses are those of the same keys without along-course starts.
+        if stage == 2:
+            np.testing.assert_allclose(np.asarray(pool.starts.race.course.pos),
+                                       np.asarray(plain.starts.race.course.pos), atol=1e-5)
+
+
+def test_a_ramp_threshold_climbs_lower_rungs_sooner_but_promotes_only_at_the_stages_own(table):
+    # Stage 1 (window 7, threshold 0.8), 2 rungs climbed at 0.5: 4 of 7 (0.57) climbs rung 0 and
+    # rung 1, but at the stage's own values (rung 2) 4 of 7 does not promote; 6 of 7 (0.86) does.
+    rungs, kw = 2, dict(ramp_rungs=2, ramp_threshold=0.5)
+    state = init_curriculum(table, start_stage=1, ramp_rungs=rungs)
+    ones, four = jnp.ones(7, bool), jnp.asarray([1, 1, 1, 1, 0, 0, 0], bool)
+    for want in (1, 2, 2):
+        state = update_curriculum(state, table, ones, four, **kw)
+        assert (int(state.stage), int(state.rung)) == (1, want)
+    state = update_curriculum(state, table, ones, jnp.asarray([1, 1, 1, 1, 1, 1, 0], bool), **kw)
+    assert (int(state.stage), int(state.rung)) == (2, 0)

@@ -267,3 +267,62 @@ def test_episode_step_limit_is_a_truncation(short_step):
     assert float(state.done) == 1.0 and bool(outcome.timed_out) and bool(outcome.truncated)
     assert not bool(outcome.crashed)
     assert float(state.info["truncation"]) == 1.0
+
+
+# -- starts before a later gate ----------------------------------------------------------------
+
+def test_a_start_before_gate_k_lies_on_the_segment_to_it_and_counts_gates_from_k(env, reset_batch, rollout):
+    from icarus_jax.envs.env import ALONG_SEGMENT_FRACTION, ALONG_SPEED_FRACTION
+    from icarus_jax.envs.observation import OBS_LAYOUT
+    from icarus_jax.envs.wrappers import POOL_KEY
+
+    n, stage = 8, 0  # 3 straight gates 5 m apart
+    start_gates = jnp.asarray([0, 1, 2, 2, 1, 2, 0, 2], jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(21), n)
+    starts = jax.jit(jax.vmap(lambda k, g: env.start(k, stage, 1.0, g)))(keys, start_gates)
+    course = jax.tree_util.tree_map(np.asarray, starts.race.course)
+    pos, vel = np.asarray(starts.qpos[:, :3]), np.asarray(starts.qvel[:, :3])
+    row = env.stages[stage]
+    lo, hi = ALONG_SEGMENT_FRACTION
+    for i, k in enumerate(np.asarray(start_gates)):
+        assert int(starts.race.gates_passed[i]) == k and int(starts.race.start_gate[i]) == k
+        obs = np.asarray(starts.obs[i])
+        assert obs[OBS_LAYOUT["progress"][0]] == pytest.approx(k / 3)
+        if k == 0:  # the course's own start, at rest
+            np.testing.assert_allclose(pos[i], course.start_pos[i], atol=1e-6)
+            np.testing.assert_array_equal(vel[i], 0.0)
+            continue
+        a, b = course.pos[i, k - 1], course.pos[i, k]
+        # Along the segment from gate k-1 to gate k, within the start noise of it.
+        u = np.dot(pos[i] - a, b - a) / np.dot(b - a, b - a)
+        assert lo - 0.1 <= u <= hi + 0.1, u
+        off_line = np.linalg.norm(pos[i] - (a + u * (b - a)))
+        assert off_line <= np.sqrt(3) * row.start_noise_m + 1e-5
+        # Moving toward gate k, no faster than half the stage's target speed; the observation's
+        # next gate is gate k.
+        speed = np.linalg.norm(vel[i])
+        assert speed <= ALONG_SPEED_FRACTION * row.target_speed + 1e-5
+        if speed > 1e-3:
+            assert np.dot(vel[i] / speed, (b - pos[i]) / np.linalg.norm(b - pos[i])) == pytest.approx(1.0, abs=1e-5)
+        assert obs[OBS_LAYOUT["gate_dist"][0]] * 10 == pytest.approx(np.linalg.norm(b - pos[i]), rel=1e-4)
+
+    # Fly the starts before the last gate straight through it at 6 m/s: one gate passed is a
+    # complete lap of the 3-gate course, with gates 0 and 1 never timed.
+    state = jax.vmap(lambda s: env.state_from_start(s, 1.0))(starts)
+    pool = reset_batch.info[POOL_KEY]
+    qvel = np.array(state.pipeline_state.qvel)
+    for i in range(n):
+        target = course.pos[i, int(start_gates[i])]
+        qvel[i, :3] = 6.0 * (target - pos[i]) / np.linalg.norm(target - pos[i])
+    state = state.replace(pipeline_state=state.pipeline_state.replace(qvel=jnp.asarray(qvel)),
+                          info={**state.info, "final_obs": state.obs, POOL_KEY: pool})
+    _, rec = rollout(state, jnp.zeros((SCRIPT_STEPS_FOR_ALONG, n, 4)))
+    for i in np.flatnonzero(np.asarray(start_gates) == 2):
+        t = _first(np.asarray(rec["done"])[:, i] > 0)
+        assert t >= 0 and rec["success"][t, i] and rec["lap_complete"][t, i], i
+        assert rec["gates_passed"][t, i] == 3
+        distance = np.linalg.norm(course.pos[i, 2] - pos[i])
+        assert distance / 6.0 <= (t + 1) * DT <= distance / 5.0 + DT
+
+
+SCRIPT_STEPS_FOR_ALONG = 210  # the shared rollout's length (one compile)

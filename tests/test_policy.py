@@ -56,3 +56,25 @@ def test_a_policy_whose_parameters_do_not_match_its_config_is_refused(tmp_path):
     (tmp_path / POLICY_META).write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="parameter shapes do not match|truncated or foreign"):
         load_policy(tmp_path)
+
+
+def test_init_loads_exactly_the_given_parameters_and_refuses_another_network(tmp_path):
+    from icarus_jax.errors import ConfigError
+    from icarus_jax.train.policy import initial_params
+
+    _, params = networks_for(TINY, jax.random.PRNGKey(9))
+    save_policy(tmp_path / "src" / "policy", params, TINY)
+    assert initial_params(TINY) is None  # no init: fresh parameters
+    loaded = initial_params(dataclasses.replace(TINY, init=str(tmp_path / "src")))
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(loaded)):
+        np.testing.assert_array_equal(a, b)
+    # Another width or action mode would give the parameters another meaning: one line, naming both.
+    with pytest.raises(ConfigError, match=r"^init='.*src': that policy has hidden=\(8, 5\), this run hidden=\(8, 6\); pass --hidden 8,5"):
+        initial_params(dataclasses.replace(TINY, hidden=(8, 6), init=str(tmp_path / "src")))
+    with pytest.raises(ConfigError, match=r"action_mode='ctbr', this run action_mode='motors'"):
+        initial_params(dataclasses.replace(TINY, action_mode="motors", init=str(tmp_path / "src")))
+    with pytest.raises(ConfigError, match=r"^init='.*nowhere': .*no such file or directory"):
+        initial_params(dataclasses.replace(TINY, init=str(tmp_path / "nowhere")))
+    # The shipped policy by name.
+    shipped = initial_params(dataclasses.replace(PRESETS["default"], init="pretrained"))
+    assert shipped.policy["params"]["Dense_0"]["kernel"].shape == (OBS_SIZE, 256)

@@ -192,12 +192,13 @@ PARAMS = RewardParams(
 
 def _shape(crashed=0.0, dt_s=0.02, params=PARAMS, **over):
     # Drone at (0, 0, 2) flying 3 m/s straight at a 1 m gate 4 m ahead, level, steady actions.
-    kw = dict(passed=v(0.0), is_last=v(0.0), crashed=v(crashed), stalled=v(0.0),
+    kw = dict(passed=v(0.0), is_last=v(0.0), crashed=v(crashed), stalled=v(0.0), terminal=v(crashed),
               gates_passed_before=jnp.int32(1),
-              n_gates=jnp.int32(3), prev_dist=v(4.1), dist=v(4.0), drone_pos=v(0, 0, 2),
-              velocity=v(3, 0, 0), body_x_world=v(1, 0, 0), gate_pos=v(4, 0, 2),
-              gate_yaw=jnp.float32(0.0), gate_size=v(1.0), action=jnp.zeros(4),
-              prev_action=jnp.zeros(4), prev_prev_action=jnp.zeros(4))
+              n_gates=jnp.int32(3), prev_dist=v(4.1), dist=v(4.0), prev_drone_pos=v(-0.06, 0, 2),
+              drone_pos=v(0, 0, 2), velocity=v(3, 0, 0), prev_body_x_world=v(1, 0, 0),
+              body_x_world=v(1, 0, 0), gate_pos=v(4, 0, 2), gate_yaw=jnp.float32(0.0), gate_size=v(1.0),
+              next_gate_pos=v(4, 0, 2), next_gate_yaw=jnp.float32(0.0), next_gate_size=v(1.0),
+              action=jnp.zeros(4), prev_action=jnp.zeros(4), prev_prev_action=jnp.zeros(4))
     kw.update(over)
     return shape_reward(params, SCHED, dt_s=dt_s, **kw)
 
@@ -260,3 +261,76 @@ def test_terms_vmap_over_a_batch():
     single = [float(gate_proximity_bonus(p, GATE, GATE_YAW, v(1.2), 1.0, 5.0)) for p in positions]
     np.testing.assert_allclose(np.asarray(batched), single, rtol=1e-5)
     assert single[2] == 0.0 and single[1] > single[0] > 0.0
+
+
+# -- the potential form of the proximity and heading bonuses ---------------------------------
+
+POTENTIAL = PARAMS.replace(bonus_form="potential")
+
+
+def _phi_by_hand(pos, body_x, gate, yaw, size, w_prox=1.0, approach=5.0, w_head=0.2):
+    """The seed's proximity Gaussian and heading cosine at one state, written out in NumPy."""
+    rel = np.asarray(pos, float) - np.asarray(gate, float)
+    c, s = math.cos(yaw), math.sin(yaw)
+    lx, ly, lz = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2]
+    sigma = max(size / 2, 0.1)
+    prox = w_prox * math.exp(-(ly ** 2 + lz ** 2) / (2 * sigma ** 2)) * (1 - abs(lx) / approach) if -approach <= lx < 0 else 0.0
+    to_gate = -rel / np.linalg.norm(rel)
+    return prox, w_head * float(np.dot(body_x, to_gate))
+
+
+def _step_terms(params, p0, p1, x0, x1, gate, next_gate, terminal=0.0, crashed=0.0):
+    (g_pos, g_yaw, g_size), (n_pos, n_yaw, n_size) = gate, next_gate
+    _, terms = _shape(params=params, crashed=crashed, terminal=v(terminal), prev_drone_pos=v(*p0),
+                      drone_pos=v(*p1), prev_body_x_world=v(*x0), body_x_world=v(*x1), gate_pos=v(*g_pos),
+                      gate_yaw=jnp.float32(g_yaw), gate_size=v(g_size), next_gate_pos=v(*n_pos),
+                      next_gate_yaw=jnp.float32(n_yaw), next_gate_size=v(n_size))
+    return float(terms["proximity"]), float(terms["heading"])
+
+
+def test_a_hovering_drone_earns_nothing_from_the_potential_bonuses():
+    gate = ((4.0, 0.0, 2.0), 0.0, 1.0)
+    here, facing = (2.0, 0.3, 2.0), (1.0, 0.0, 0.0)
+    prox, head = _step_terms(POTENTIAL, here, here, facing, facing, gate, gate)
+    assert prox == 0.0 and head == 0.0
+    # The seed's rate form pays the same hover at every step: 0.02 s x exp(-0.09 / 0.5) x (1 - 2/5).
+    prox_rate, head_rate = _step_terms(PARAMS, here, here, facing, facing, gate, gate)
+    assert prox_rate == approx(0.02 * math.exp(-0.18) * 0.6, rel=1e-5)
+    assert head_rate > 0.0
+
+
+def test_potential_bonuses_sum_to_phi_end_minus_phi_start_over_an_episode():
+    # Gate A at x = 4 facing +x, gate B 5 m on and 1 m to the left, facing along that leg. The
+    # drone flies in 0.25 m steps along y = 0.2 through A, turning its nose toward B after it.
+    gate_a = ((4.0, 0.0, 2.0), 0.0, 1.0)
+    yaw_b = math.atan2(1.0, 5.0)
+    gate_b = ((9.0, 1.0, 2.0), yaw_b, 1.2)
+    xs = np.arange(0.5, 8.01, 0.25)
+    path = [(x, 0.2 + 0.15 * max(0.0, x - 4.0), 2.0) for x in xs]
+    noses = [(math.cos(0.1 * max(0.0, x - 4.0)), math.sin(0.1 * max(0.0, x - 4.0)), 0.0) for x in xs]
+    total_prox = total_head = 0.0
+    for i in range(len(path) - 1):
+        before = gate_a if path[i][0] < 4.0 else gate_b  # next gate at the start of the step ...
+        after = gate_a if path[i + 1][0] < 4.0 else gate_b  # ... and after it (A passed at x = 4)
+        prox, head = _step_terms(POTENTIAL, path[i], path[i + 1], noses[i], noses[i + 1], before, after)
+        total_prox, total_head = total_prox + prox, total_head + head
+    start = _phi_by_hand(path[0], noses[0], *gate_a)
+    end = _phi_by_hand(path[-1], noses[-1], *gate_b)
+    assert start[0] > 0.2 and end[0] > 0.5  # neither potential is near zero
+    assert total_prox == approx(end[0] - start[0], rel=1e-4, abs=1e-5)
+    assert total_head == approx(end[1] - start[1], rel=1e-4, abs=1e-5)
+    # Ending the same flight with a terminal step (a crash, a lap, a budget expiry): Phi(end) = 0.
+    prox, head = _step_terms(POTENTIAL, path[-2], path[-1], noses[-2], noses[-1], gate_b, gate_b, terminal=1.0)
+    last = _phi_by_hand(path[-2], noses[-2], *gate_b)
+    assert prox == approx(-last[0], rel=1e-5) and head == approx(-last[1], rel=1e-5)
+
+
+def test_a_crash_under_the_potential_form_gives_the_potential_back():
+    gate = ((4.0, 0.0, 2.0), 0.0, 1.0)
+    p0, p1, nose = (3.0, 0.1, 2.0), (3.1, 0.1, 2.0), (1.0, 0.0, 0.0)
+    prox, head = _step_terms(POTENTIAL, p0, p1, nose, nose, gate, gate, terminal=1.0, crashed=1.0)
+    phi = _phi_by_hand(p0, nose, *gate)
+    assert prox == approx(-phi[0], rel=1e-5) and head == approx(-phi[1], rel=1e-5)
+    # The rate form keeps the seed's rule: after a crash only the penalty counts.
+    prox_rate, head_rate = _step_terms(PARAMS, p0, p1, nose, nose, gate, gate, terminal=1.0, crashed=1.0)
+    assert prox_rate == 0.0 and head_rate == 0.0

@@ -394,11 +394,11 @@ def test_train_cli_bad_track_is_one_line_and_exit_2(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
 
 
-def test_the_readme_example_track_file_is_valid():
+def test_the_documented_example_track_file_is_valid():
     import pathlib
     from icarus_jax.envs.tracks import tomllib  # tomli below Python 3.11
-    text = (pathlib.Path(__file__).parents[1] / "README.md").read_text(encoding="utf-8")
+    text = (pathlib.Path(__file__).parents[1] / "docs" / "tracks.md").read_text(encoding="utf-8")
     block = text.split("```toml\n# my_track.toml", 1)[1].split("```", 1)[0].split("\n", 1)[1]
-    track = parse_track(tomllib.loads(block), source="README")
+    track = parse_track(tomllib.loads(block), source="docs/tracks.md")
     assert (track.name, track.laps, len(track.gates), track.n_race_gates) == ("my_track", 2, 4, 8)
     assert track.noise.pos_xy_m == 0.2 and track.gates[2].size_m == 1.0

@@ -227,6 +227,10 @@ def test_best_checkpoint_is_chosen_on_validation_not_on_the_benchmark(tmp_path):
     (["--gamma", "abc"], "gamma"),
     (["--preset", "nope"], "preset"),
     (["--no-such-field", "1"], "no-such-field"),
+    (["--start-along", "0.95"], "start_along"),
+    (["--bonus-form", "shaped"], "bonus_form"),
+    (["--start-stage", "3"], "start_stage"),
+    (["--init", "pretrained", "--hidden", "64,64"], "init"),
 ])
 def test_cli_bad_values_exit_2_naming_the_field(args, field, tmp_path):
     out = subprocess.run([sys.executable, "-m", "icarus_jax.train", "--out", str(tmp_path / "r"), *args],
@@ -235,6 +239,7 @@ def test_cli_bad_values_exit_2_naming_the_field(args, field, tmp_path):
     lines = [line for line in out.stderr.splitlines() if line.startswith("error")]
     assert len(lines) == 1 and field in lines[0], out.stderr
     assert "Traceback" not in out.stderr
+    assert not (tmp_path / "r").exists()  # a refused command leaves nothing behind
 
 
 def test_cli_help_names_each_fields_default_once():
@@ -253,7 +258,7 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     from icarus_jax.train.cli import expected_duration
 
     cpu = resolve_for_backend(PRESETS["default"], "default", "cpu", set())
-    assert (cpu.num_envs, cpu.total_steps) == (256, 15_000_000)
+    assert (cpu.num_envs, cpu.total_steps) == (256, 12_000_000)
     assert 0 < cpu.eval_every_chunks * cpu.iterations_per_chunk * cpu.steps_per_iteration < cpu.total_steps
     # fields the user set are kept; the GPU and other presets are untouched
     mine = resolve_for_backend(dataclasses.replace(PRESETS["default"], total_steps=123), "default", "cpu",

@@ -17,17 +17,18 @@ import jax
 import numpy as np
 
 from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer
-from icarus_jax.config import RESUME_FIXED, RESUME_OVERRIDABLE, TrainConfig, config_hash
+from icarus_jax.config import (
+    OVERRIDE_HISTORY, RESUME_FIXED, RESUME_OVERRIDABLE, TrainConfig, config_hash, split_run_config)
 from icarus_jax.envs.env import RacingEnv, make_env
 from icarus_jax.envs.rewards import RewardParams
 from icarus_jax.envs.stages import stages_for
 from icarus_jax.envs.tracks import training_track, with_track_stage
-from icarus_jax.errors import ConfigError
+from icarus_jax.errors import ConfigError, field_checker
 from icarus_jax.progress import ProgressBar, rewind_metrics
 from icarus_jax.runfiles import DiskError, RunFileError, disk_error, read_json, write_json
 from icarus_jax.runlock import RunLock
 from icarus_jax.train.evaluator import PeriodicEvaluator
-from icarus_jax.train.policy import save_policy
+from icarus_jax.train.policy import initial_params, save_policy
 from icarus_jax.train.hooks import Callback, chunk_metrics, close_all, eval_document, standard_callbacks
 from icarus_jax.train.step import (
     TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
@@ -38,7 +39,6 @@ RESULTS_VERSION = "1.0"
 # 2-core CPU two compiles at once delayed the first iteration and saved nothing). The first
 # evaluation waits for it only if it is not done by then.
 SPARE_CORES_FOR_COMPILE = 4
-OVERRIDE_HISTORY = "resume_overrides"  # config.json key: what each --resume changed, in order
 
 
 class TrainingDiverged(RuntimeError):
@@ -49,12 +49,25 @@ class RunError(ValueError):
     """The run directory cannot be used as asked (exists already, has no run to resume)."""
 
 
-def validated(config: TrainConfig) -> TrainConfig:
+def validated(config: TrainConfig, *, new_run: bool = False) -> TrainConfig:
     """The config checked whole (ConfigError naming the first bad field): its own fields, then
-    those that depend on its stage set."""
-    stages_for(config.validate())
-    training_track(config)  # --track: the file's own checks
+    those that depend on its stage set; for a `new_run` also the policy `init` names (a resumed
+    run never reads it again: its checkpoint holds the parameters)."""
+    stages = stages_for(config.validate())
+    track = training_track(config)  # --track: the file's own checks
+    n_stages = len(stages) + (track is not None)
+    field_checker(config)(config.start_stage < n_stages, "start_stage",
+                          f"in [0, {n_stages - 1}] (the stages of stages={config.stages!r}"
+                          + (" and the track's" if track is not None else "") + ")")
+    if new_run:
+        initial_params(config)
     return config
+
+
+def fresh_state_config(config: TrainConfig, resume: bool) -> TrainConfig:
+    """The config a run's first state is built from: a resume's state comes from its checkpoint,
+    so it does not load `init` (which may have moved since)."""
+    return dataclasses.replace(config, init="") if resume else config
 
 
 def env_for(config: TrainConfig) -> RacingEnv:
@@ -62,7 +75,7 @@ def env_for(config: TrainConfig) -> RacingEnv:
     if track is not None:  # --track: the curriculum, then a final stage on the track (envs/tracks.py)
         stages = with_track_stage(stages, track)
     return make_env(stages=stages, action_mode=config.action_mode,
-                    reward=RewardParams(stall_penalty=config.stall_penalty),
+                    reward=RewardParams(stall_penalty=config.stall_penalty, bonus_form=config.bonus_form),
                     max_episode_steps=config.max_episode_steps, track=track)
 
 
@@ -119,9 +132,9 @@ def resume_changes(config: TrainConfig, overrides: dict[str, Any]) -> dict[str, 
 def read_run_config(config_path: Path) -> tuple[TrainConfig, list]:
     """A run's config.json: the config and its history of resume overrides."""
     doc = read_json(config_path)
-    history = doc.pop(OVERRIDE_HISTORY, [])
     try:
-        return validated(TrainConfig.from_json(doc)), history if isinstance(history, list) else []
+        config, history = split_run_config(doc)
+        return validated(config), history
     except (ConfigError, TypeError) as err:
         raise RunFileError(f"{config_path}: not a valid run config ({err})") from None
 
@@ -157,7 +170,7 @@ def open_run(config: TrainConfig, run_dir: Path, resume: bool, overrides: dict[s
         return config, history, resume_changes(config, overrides)
     if config_path.exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
-    validated(config)
+    validated(config, new_run=True)
     write_run_config(config_path, config, [])
     _, note = rewind_metrics(run_dir, 0)  # a killed earlier start's lines, if any
     if note:
@@ -217,6 +230,8 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, ove
         raise RunError(f"--resume {run_dir}: no run there (config.json missing)")
     if overrides and not resume:
         raise RunError("overrides apply to a resumed run only")
+    if resume:  # a damaged config.json is refused before anything in the run folder is touched
+        read_run_config(run_dir / "config.json")
 
     def body(cleanup, checkpointers):
         return _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides or {},
@@ -231,7 +246,7 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
     checkpointers.append(checkpointer)
     config, history, changes = open_run(config, run_dir, resume, overrides, log)
     checkpointer.keep = config.keep_checkpoints
-    ts = init_train_state(config, env_for(config))
+    ts = init_train_state(fresh_state_config(config, resume), env_for(config))
     wall_offset = 0.0
     if resume:
         ts, config, wall_offset = resume_state(checkpointer, ts, config, run_dir, history, changes,

@@ -17,7 +17,7 @@ import numpy as np
 
 import icarus_jax
 from icarus_jax.checkpoint import CHECKPOINT_FORMAT, CheckpointError, first_line
-from icarus_jax.config import TrainConfig
+from icarus_jax.config import TrainConfig, split_run_config
 from icarus_jax.envs.env import ACTION_SIZE
 from icarus_jax.envs.observation import OBS_SIZE
 from icarus_jax.runfiles import RunFileError, atomic_write, file_digest, read_json
@@ -86,12 +86,15 @@ def _checkpoint_of(path: Path) -> tuple[Path, int | None] | None:
 def _load_checkpoint_policy(run_dir: Path, step: int | None) -> tuple[DeterministicPolicy, Params, dict]:
     """The policy part of a training checkpoint, with the run's config.json."""
     from icarus_jax.checkpoint import TrainCheckpointer
-    from icarus_jax.train.loop import read_run_config
 
+    path = run_dir / "config.json"
     try:
-        config, _ = read_run_config(run_dir / "config.json")
+        config, _ = split_run_config(read_json(path))
+        config.validate()  # only the shapes matter here: the networks' widths and action mode
     except RunFileError as err:
         raise CheckpointError(str(err)) from None
+    except (ValueError, TypeError) as err:  # ConfigError is a ValueError
+        raise CheckpointError(f"{path}: not a valid run config ({err})") from None
     nets, template = networks_for(config)
     checkpointer = TrainCheckpointer(run_dir)
     try:
@@ -153,3 +156,29 @@ def load_policy(path: str | os.PathLike) -> tuple[DeterministicPolicy, Params, d
 def pretrained_path() -> Path:
     """Where the shipped policy lives inside the package."""
     return PRETRAINED_DIR
+
+
+def initial_params(config: TrainConfig) -> Params | None:
+    """The parameters `config.init` names ("pretrained", a run, a policy folder or file, or a
+    training checkpoint), or None when it names none. A policy of another network shape or action
+    mode is refused with one ConfigError line: its outputs would mean other things."""
+    if not config.init:
+        return None
+    from icarus_jax.errors import ConfigError
+    path = pretrained_path() if config.init == "pretrained" else Path(config.init)
+    try:
+        _, params, meta = load_policy(path)
+    except CheckpointError as err:
+        raise ConfigError(f"init={config.init!r}: {err}") from None
+    source = meta.get("config", {})
+    for name in ("hidden", "action_mode"):
+        theirs, ours = source.get(name), getattr(config, name)
+        theirs = tuple(theirs) if isinstance(theirs, list) else theirs
+        if theirs != ours:
+            raise ConfigError(f"init={config.init!r}: that policy has {name}={theirs!r}, this run "
+                              f"{name}={ours!r}; pass --{name.replace('_', '-')} {_flag(theirs)} or another policy")
+    return params
+
+
+def _flag(value) -> str:
+    return ",".join(str(v) for v in value) if isinstance(value, tuple) else str(value)

@@ -9,9 +9,9 @@ calls back to Python.
 
 from __future__ import annotations
 
-from typing import Callable
-
 import dataclasses
+import functools
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from icarus_jax.config import TrainConfig
 from icarus_jax.errors import ConfigError
 from icarus_jax.envs.curriculum import (
-    CurriculumState, init_curriculum, success_rate, update_curriculum, widen_windows, window_size)
+    CurriculumState, difficulty, init_curriculum, success_rate, update_curriculum, widen_windows, window_size)
 from icarus_jax.envs.env import RacingEnv
 from icarus_jax.envs.stages import StageTable
 from icarus_jax.envs.outcome import EpisodeOutcome
@@ -32,7 +32,7 @@ from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_si
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
 from icarus_jax.train.networks import Networks, Params, bounded_log_std, sample_action
-from icarus_jax.train.policy import networks_for
+from icarus_jax.train.policy import initial_params, networks_for
 
 
 DATA_AXIS = "data"
@@ -81,14 +81,20 @@ def build(config: TrainConfig, env: RacingEnv) -> tuple[Networks, optax.Gradient
 
 
 def init_train_state(config: TrainConfig, env: RacingEnv) -> TrainState:
-    """Fresh parameters, optimizer, env batch at stage 0 and curriculum, all from `config.seed`."""
+    """Fresh parameters (or `config.init`'s, with a fresh optimizer), optimizer, env batch and
+    curriculum at `config.start_stage`, all from `config.seed`."""
     key = jax.random.PRNGKey(config.seed)
     key, k_net, k_env = jax.random.split(key, 3)
     _, params = networks_for(config, k_net)
+    loaded = initial_params(config)
+    params = params if loaded is None else jax.tree_util.tree_map(jnp.asarray, loaded)
     optimizer = make_optimizer(config)
-    env_state = jax.jit(batch_env(config, env).reset)(jax.random.split(k_env, config.num_envs))
+    curriculum = init_curriculum(curriculum_table(config, env), config.start_stage, config.ramp_rungs)
+    reset = functools.partial(batch_env(config, env).reset, stage=config.start_stage,
+                              difficulty=difficulty(curriculum, config.ramp_rungs))
+    env_state = jax.jit(reset)(jax.random.split(k_env, config.num_envs))
     ts = TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,
-                      curriculum=init_curriculum(curriculum_table(config, env)), key=key,
+                      curriculum=curriculum, key=key,
                       iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
     return unalias(ts)
 
@@ -106,9 +112,10 @@ def stack_states(states: list[TrainState]) -> TrainState:
 
 def batch_env(config: TrainConfig, env: RacingEnv) -> AutoResetWrapper:
     """The training batch: `env` vmapped over `config.num_envs`, auto-reset from a pool of starts
-    (a `config.stage_mix` fraction of them from earlier stages)."""
+    (a `config.stage_mix` fraction of them from earlier stages, a `config.start_along` fraction
+    before a later gate)."""
     return AutoResetWrapper(env, default_pool_size(config.num_envs, config.unroll_length),
-                            stage_mix=config.stage_mix)
+                            stage_mix=config.stage_mix, start_along=config.start_along)
 
 
 def curriculum_table(config: TrainConfig, env: RacingEnv) -> StageTable:
@@ -131,7 +138,8 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
     nets, optimizer = build(config, env)
     train_env = batch_env(config, env)  # not `batch`: train_step's minibatch data is
     table = curriculum_table(config, env)
-    rule = dict(demotion_threshold=config.demotion_threshold, demotion_patience=config.demotion_patience)
+    rule = dict(demotion_threshold=config.demotion_threshold, demotion_patience=config.demotion_patience,
+                ramp_rungs=config.ramp_rungs, ramp_threshold=config.ramp_threshold)
     n_samples = config.steps_per_iteration
 
     def rollout_step(carry, _):
@@ -173,7 +181,8 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         cur = ts.curriculum
         # The stage reaches the env as data: this iteration's resets start from a pool drawn
         # for the curriculum's stage, and every env runs at its scheduler progress.
-        env_state = train_env.refresh(ts.env_state, cur.stage, cur.speed_progress)
+        env_state = train_env.refresh(ts.env_state, cur.stage, cur.speed_progress,
+                                      difficulty(cur, config.ramp_rungs))
         (env_state, _, _), tr = jax.lax.scan(
             rollout_step, (env_state, ts.params, k_roll), None, length=config.unroll_length)
 
@@ -182,16 +191,20 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         out = tr.outcome
         if config.promotion_check == "step":
             def curriculum_step(c, xs):
-                done, success, stage = xs
-                return update_curriculum(c, table, done > 0, success, episode_stage=stage, **rule), None
+                done, o = xs
+                return update_curriculum(c, table, done > 0, o.success, episode_stage=o.episode_stage,
+                                         start_gate=o.start_gate, episode_difficulty=o.episode_difficulty,
+                                         **rule), None
 
-            cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, out.success, out.episode_stage))
+            cur, _ = jax.lax.scan(curriculum_step, cur, (tr.done, out))
         else:
             def in_time_order(x):
                 return x.reshape(-1)  # (T, B) -> T * B, step by step as the episodes ended
 
             cur = update_curriculum(cur, table, in_time_order(tr.done) > 0, in_time_order(out.success),
-                                    episode_stage=in_time_order(out.episode_stage), **rule)
+                                    episode_stage=in_time_order(out.episode_stage),
+                                    start_gate=in_time_order(out.start_gate),
+                                    episode_difficulty=in_time_order(out.episode_difficulty), **rule)
 
         next_values = nets.value_fn(ts.params, tr.final_obs)
         advantages, targets = compute_gae(tr.reward, tr.value, next_values, tr.done,
@@ -207,7 +220,11 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         # Episodes of an earlier stage than the iteration's (mixed in, or started before a
         # demotion went the other way: rare) against those of the stage being learned.
         mixed = done & (out.episode_stage < ts.curriculum.stage)
-        current = done & (out.episode_stage == ts.curriculum.stage)
+        # The current stage's episodes from the course start (those the window counts), and those
+        # that started before a later gate.
+        own = done & (out.episode_stage == ts.curriculum.stage)
+        current = own & out.from_course_start
+        along = own & ~out.from_course_start
         resets, reused = pool_reuse(env_state)
         metrics = {k: jnp.mean(v) for k, v in parts.items()}
         metrics.update({
@@ -229,7 +246,15 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
             "curriculum/promotions": cur.promotions.astype(jnp.float32),
             "curriculum/demotions": cur.demotions.astype(jnp.float32),
             "curriculum/window": window_size(cur, table).astype(jnp.float32),
+            "curriculum/rung": cur.rung.astype(jnp.float32),
+            "curriculum/difficulty": difficulty(cur, config.ramp_rungs),
             "episode/stage_success": _masked_mean(out.success.astype(jnp.float32), current),
+            "episode/stage_budget_expired": _masked_mean(out.budget_expired.astype(jnp.float32), current),
+            "episode/stage_crashed": _masked_mean(out.crashed.astype(jnp.float32), current),
+            "episode/stage_gates_passed": _masked_mean(out.gates_passed.astype(jnp.float32), current),
+            "episode/budget_expired": _masked_mean(out.budget_expired.astype(jnp.float32), done),
+            "episode/along_fraction": jnp.sum(along) / jnp.maximum(jnp.sum(done), 1),
+            "episode/along_success": _masked_mean(out.success.astype(jnp.float32), along),
             "episode/mixed_fraction": jnp.sum(mixed) / jnp.maximum(jnp.sum(done), 1),
             "episode/mixed_success": _masked_mean(out.success.astype(jnp.float32), mixed),
             # Scales that change at a promotion (before the advantage normalization).

@@ -25,8 +25,8 @@ from icarus_jax.progress import SweepProgressBar
 from icarus_jax.runfiles import read_json, write_json
 from icarus_jax.train.hooks import Callback, close_all, standard_callbacks
 from icarus_jax.train.loop import (
-    RunError, default_evaluator, env_for, finish_run, guarded, open_run, resume_state, run_chunks,
-    total_chunks, validated)
+    RunError, default_evaluator, env_for, finish_run, fresh_state_config, guarded, open_run, resume_state,
+    run_chunks, total_chunks, validated)
 from icarus_jax.train.step import init_sweep_state, make_train_chunk, stack_states, unalias
 
 SWEEP_FILE = "sweep.json"
@@ -62,7 +62,7 @@ def _open_sweep(config: TrainConfig, run_dir: Path, n_seeds: int | None, resume:
         raise ConfigError(f"seeds={n_seeds!r}: must be in [1, 1024]")
     if (run_dir / SWEEP_FILE).exists() or (run_dir / "config.json").exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume {run_dir} or another --out")
-    validated(config)
+    validated(config, new_run=True)
     if config.devices != "1":
         raise ConfigError(f"devices={config.devices!r}: a seed sweep runs on one device")
     seeds = [config.seed + k for k in range(n_seeds)]
@@ -117,7 +117,7 @@ def _sweep_locked(config, run_dir, cleanup, checkpointers, n_seeds, resume, over
     config = dataclasses.replace(opened[0][0], seed=seeds[0])
     dirs = [seed_dir(run_dir, s) for s in seeds]
     checkpointers += [TrainCheckpointer(d, keep=config.keep_checkpoints, log=log) for d in dirs]
-    ts = init_sweep_state(config, env_for(config), seeds)
+    ts = init_sweep_state(fresh_state_config(config, resume), env_for(config), seeds)
     wall_offset = 0.0
     if resume:
         ts, config, wall_offset = _resume(ts, seeds, opened, checkpointers, dirs, overrides, log)
