@@ -1,6 +1,12 @@
 """The pure-functional racing world: MJX drone, gate courses, rewards, observation, curriculum, env."""
 
-from icarus_jax.envs.course import Course, build_gates, track_alpha
+# First: MJX prints two "Failed to import warp" lines when its optional Warp backend is absent;
+# importing it through the runtime drops exactly those, so importing icarus_jax prints nothing.
+from icarus_jax.runtime import import_mjx_quietly
+
+import_mjx_quietly()
+
+from icarus_jax.envs.course import Course  # noqa: E402 (after the quiet MJX import), build_gates, track_alpha
 from icarus_jax.envs.curriculum import CurriculumState, init_curriculum, update_curriculum
 from icarus_jax.envs.drone import ActionMode, DroneParams, MAX_GATES
 from icarus_jax.envs.env import RacingEnv, make_env

@@ -19,7 +19,7 @@ from icarus_jax.eval.grade import grade as grade_of
 from icarus_jax.eval.harness import (
     MAX_STEPS, N_EPISODES_DEFAULT, SEED_BASE, EvalCourse, course_name, course_track, harness_hash, lap_bound,
     resolve_course, track_info)
-from icarus_jax.eval.report import results_dict  # report needs EvalResult only for type hints
+from icarus_jax.eval.report import results_dict
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -11,15 +11,16 @@ import json
 import math
 import os
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from icarus_jax.config import config_hash, jsonable_config
 from icarus_jax.eval.harness import HARNESS_VERSION, course_stage
 
-if TYPE_CHECKING:
-    from icarus_jax.eval.kpis import EvalResult
+# What these functions take: an `eval.kpis.EvalResult` (named here without importing it, since
+# eval.kpis imports this module to build its results document).
+EvalResult = Any
 
 
 def _clean(x: Any) -> Any:
