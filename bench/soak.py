@@ -40,7 +40,7 @@ def _train_cmd(args: list[str]) -> list[str]:
 def _env(cache_dir: Path) -> dict[str, str]:
     # Every attempt compiles from this cache: a resume costs start-up, not a fresh compile.
     return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache_dir),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
 
 
 def _iteration(run: Path) -> int:

@@ -4,8 +4,10 @@
 
 - **Compilation cache.** Compiled XLA programs are kept on disk, so a second run with the same
   shapes starts without recompiling. Where: `$ICARUS_JAX_CACHE` if set, else
-  `$XDG_CACHE_HOME/icarus_jax/xla`, else `~/.cache/icarus_jax/xla`. Programs that compiled in
-  under a second are not kept. A cache directory the user gave JAX already (the
+  `$XDG_CACHE_HOME/icarus_jax/xla`, else `~/.cache/icarus_jax/xla`. Every program is kept,
+  the small ones too: a start builds about a hundred of them (parameter and state set-up, the
+  optimizer), and reading each back costs less than compiling it (a warm start of a tiny run on
+  a 2-core CPU: 14 s instead of 22 s). A cache directory the user gave JAX already (the
   `JAX_COMPILATION_CACHE_DIR` environment variable or `jax.config`) is left as it is.
   Switch it off with `ICARUS_JAX_NO_COMPILE_CACHE=1`.
 - **MJX's import.** `from mujoco import mjx` prints "Failed to import warp: ..." and "Failed to
@@ -23,7 +25,7 @@ from pathlib import Path
 
 NO_CACHE_ENV = "ICARUS_JAX_NO_COMPILE_CACHE"
 CACHE_DIR_ENV = "ICARUS_JAX_CACHE"
-MIN_COMPILE_TIME_S = 1.0
+MIN_COMPILE_TIME_S = 0.0  # keep every compiled program (see above)
 # What mujoco/mjx/warp/__init__.py prints when Warp is absent.
 _WARP_LINES = ("Failed to import warp:", "Failed to import mujoco_warp:")
 

@@ -7,14 +7,16 @@ persistent compilation cache is used across processes.
 from __future__ import annotations
 
 import collections
-import os
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get("ICARUS_JAX_CACHE", os.path.expanduser("~/.cache/icarus_jax/xla")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+from icarus_jax.runtime import MIN_COMPILE_TIME_S, default_cache_dir
+
+# The commands' cache ($ICARUS_JAX_CACHE, else the user's), so the CLIs the tests start share it.
+jax.config.update("jax_compilation_cache_dir", str(default_cache_dir()))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
 
 
 @pytest.fixture(scope="session")

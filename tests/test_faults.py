@@ -42,7 +42,7 @@ TINY = ["--preset", "smoke", "--num-envs", "16", "--unroll-length", "8", "--num-
 DRIVER = r"""
 import sys, jax
 jax.config.update("jax_compilation_cache_dir", sys.argv[1])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 from icarus_jax.train.cli import main
 sys.exit(main(sys.argv[2:]))
 """

@@ -92,7 +92,7 @@ def executed(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:  # the kernel inherits this environment
         mp.setenv("ICARUS_NOTEBOOK_CI", "1")
         mp.setenv("JAX_COMPILATION_CACHE_DIR", cache)
-        mp.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+        mp.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         mp.setenv("PYTHONUNBUFFERED", "1")
         # The checkout under test, not whichever copy is installed (a worktree's own code).
         mp.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(NOTEBOOK.parents[1]), os.environ.get("PYTHONPATH")])))

@@ -34,7 +34,7 @@ def test_eval_command_prints_no_warp_line_and_fills_the_cache(tmp_path):
     assert "Failed to import" not in text
     assert "completion rate" in out.stdout and "grade" in out.stdout  # the KPI table still prints
     cache = tmp_path / "xdg" / "icarus_jax" / "xla"
-    assert cache.is_dir() and any(cache.iterdir())  # the rollout's compile (> 1 s) was kept
+    assert cache.is_dir() and any(cache.iterdir())  # the rollout's compile was kept
 
 
 @pytest.fixture
@@ -42,18 +42,23 @@ def no_cache_config(monkeypatch, tmp_path):
     """This process with no cache directory chosen yet (conftest's choice restored afterwards)."""
     import jax
     before = jax.config.jax_compilation_cache_dir
+    min_time = jax.config.jax_persistent_cache_min_compile_time_secs
     for name in ("ICARUS_JAX_CACHE", "ICARUS_JAX_NO_COMPILE_CACHE"):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     jax.config.update("jax_compilation_cache_dir", None)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 5.0)  # JAX's default is 1 s
     yield jax.config
     jax.config.update("jax_compilation_cache_dir", before)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_time)
 
 
 def test_cache_goes_to_the_user_cache_directory(no_cache_config, tmp_path):
     expected = tmp_path / "xdg" / "icarus_jax" / "xla"
     assert enable_compile_cache() == expected and expected.is_dir()
     assert no_cache_config.jax_compilation_cache_dir == str(expected)
+    # Every program is kept: a start's ~100 small set-up programs read back faster than they compile.
+    assert no_cache_config.jax_persistent_cache_min_compile_time_secs == 0.0
 
 
 def test_off_switch_leaves_the_cache_off(no_cache_config, monkeypatch, tmp_path):
