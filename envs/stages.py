@@ -122,11 +122,13 @@ SEED_STAGES: tuple[StageConfig, ...] = (
 )
 
 
-# The default stages are the seed's, except that the last one also draws sustained turns both
-# ways: each course turns by a mean of up to 36 deg a gate (Track Alpha's turn), the seed's
-# +-40 deg on top. The seed's last stage turns +-40 deg at random, so its courses almost never
-# turn one way for long: policies trained on them crashed at Track Alpha's 4th gate.
-DEFAULT_STAGES: tuple[StageConfig, ...] = SEED_STAGES[:2] + (dataclasses.replace(SEED_STAGES[2], turn_bias_deg=36.0),)
+# The default stages are the seed's. `TURN_STAGES` ("turns") add sustained turns to the last
+# stage: each course turns by a mean of up to 36 deg a gate (Track Alpha's turn), the seed's
+# +-40 deg on top. With the in-stage ramp and starts along the course, the seed's stages gave
+# Track Alpha S on 3 of 3 CPU seeds as the turns did, sooner and with fewer demotions, and flew
+# the held-out random courses better (89% against 41% of laps for seed 2): BENCHMARKS.md.
+DEFAULT_STAGES: tuple[StageConfig, ...] = SEED_STAGES
+TURN_STAGES: tuple[StageConfig, ...] = SEED_STAGES[:2] + (dataclasses.replace(SEED_STAGES[2], turn_bias_deg=36.0),)
 
 
 # StageConfig fields the table holds in radians, as `<name>_rad`: converted on the host in float64.
@@ -199,6 +201,7 @@ STAGE_SETS: dict[str, tuple[StageConfig, ...]] = {
     "default": DEFAULT_STAGES,
     "seed": SEED_STAGES,
     "stage0": SEED_STAGES[:1],  # only the first stage: quick learning checks
+    "turns": TURN_STAGES,
 }
 
 
