@@ -6,7 +6,8 @@
 #   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default sweep braxfast export
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
-#   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table (e.g. reliability:ten:--seeds,10)
+#   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
+#   (e.g. reliability:ten:--seeds,10; HELDOUT=N episodes, 0 for none)
 set -u
 export PYTHONUNBUFFERED=1
 export PYTHONPATH=$PWD/.site
@@ -35,7 +36,10 @@ for part in $parts; do case $part in
     python3 -m bench.promotion_collapse "$R/$name" > "$R/$name.collapse" 2>&1; tail -1 "$R/$name.collapse";;
   reliability:*) name=${part#reliability:}; flags=${name#*:}; name=${name%%:*}  # N seeds as one sweep
     TMO=${SWEEP_TMO:-540} run "$name" python3 -m icarus_jax.train --out "$R/$name" --no-progress ${flags//,/ }
-    python3 -m bench.reliability --analyse "$R/$name" --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1
+    # then best/ of every seed on 1,000 held-out random and random_max courses, if time allows
+    timeout "${HELDOUT_TMO:-150}" python3 -m bench.reliability --analyse "$R/$name" --heldout "${HELDOUT:-1000}" \
+      --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1 ||
+      python3 -m bench.reliability --analyse "$R/$name" --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1
     cat "$R/$name.reliability";;
 esac; done
 rm -rf "$R"/default_run/checkpoints "$R"/default_run/tb "$R"/*/seed_*/checkpoints "$R"/*/seed_*/tb

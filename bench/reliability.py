@@ -1,7 +1,7 @@
 """Does every seed learn to race? Train N seeds of a preset and say, per seed, when and how well.
 
     python -m bench.reliability --seeds 3 --out R [--seed-base 0] [--sweep] [-- TRAIN FLAGS...]
-    python -m bench.reliability --analyse R [R ...] [--json out.json]
+    python -m bench.reliability --analyse R [R ...] [--json out.json] [--heldout 1000]
 
 The first form trains seeds seed-base .. seed-base + N - 1, one `python -m icarus_jax.train
 --seed S --out R/seed_S` after the other (each command timed from launch to exit, as a user runs
@@ -15,8 +15,10 @@ stage was first reached and at which the validation episodes (the ones that choo
 graded B, A and S, and at which the Track Alpha benchmark first graded S; promotions and demotions (and the most demotions of any one stage); the
 share of the new stage's course-start episodes ended by gate-budget expiry within 2M env steps
 after each promotion (the worst promotion; the hover trap shows as a high share); the final
-policy's and best/'s Track Alpha grades, completion and mean lap. The summary line counts seeds
-whose best/ is S. `--json` writes every row and every promotion's numbers.
+policy's and best/'s Track Alpha grades, completion and mean lap. With `--heldout N`, best/ also
+flies N held-out random courses and the same courses under `random_max` (one compiled evaluator
+shared by every seed): completion and crash shares. The summary line counts seeds whose best/ is
+S. `--json` writes every row and every promotion's numbers.
 """
 
 from __future__ import annotations
@@ -123,6 +125,27 @@ def analyse_run(run: Path) -> dict[str, Any]:
     return row
 
 
+HELDOUT_COURSES = ("random", "random_max")
+
+
+def add_heldout(rows: list[dict], episodes: int) -> None:
+    """Score each row's best/ on `episodes` held-out courses of each HELDOUT_COURSES family."""
+    from icarus_jax.eval.rollout import evaluate
+    from icarus_jax.train.policy import load_policy
+    for row in rows:
+        best = Path(row["run"]) / "best"
+        if not best.is_dir():
+            continue
+        policy_fn, params, meta = load_policy(str(best))
+        mode = (meta.get("config") or {}).get("action_mode", "ctbr")
+        for course in HELDOUT_COURSES:
+            k = evaluate(policy_fn, params, episodes=episodes, course=course, action_mode=mode).kpis
+            row[f"{course}_completion"] = k["completion_rate"]
+            row[f"{course}_crash"] = k["crash_rate"]
+        print(f"held-out {row['run']}: " + ", ".join(
+            f"{c} {row[f'{c}_completion']:.3f} (crash {row[f'{c}_crash']:.3f})" for c in HELDOUT_COURSES), flush=True)
+
+
 def run_folders(path: Path) -> list[Path]:
     seeds = sorted(path.glob("seed_*"), key=lambda p: int(p.name.split("_")[1]))
     return seeds or [path]
@@ -133,25 +156,34 @@ COLUMNS = ["seed", "command_s", "env_steps", "stage1_M", "stage2_M", "val_B_M", 
            "best_grade", "best_completion", "best_lap_s"]
 
 
+HELDOUT_COLUMNS = [f"{c}_{k}" for c in HELDOUT_COURSES for k in ("completion", "crash")]
+
+
 def summarize(rows: list[dict]) -> dict[str, Any]:
     s_rows = [r for r in rows if r.get("best_grade") == "S"]
+    heldout = {f"min_{c}": min((r[c] for r in rows if c in r), default=None) for c in HELDOUT_COLUMNS[::2]}
     to_s = [r["val_S_M"] for r in rows if r.get("val_S_M") is not None]
     return {"seeds": len(rows), "best_S": len(s_rows),
             "best_below_A": sum(GRADE_ORDER.get(r.get("best_grade") or "D", 4) > GRADE_ORDER["A"] for r in rows),
             "median_val_S_M": float(np.median(to_s)) if to_s else None,
             "worst_expiry_after_promotion": max([r["worst_expiry_after_promotion"] for r in rows
                                                  if r["worst_expiry_after_promotion"] is not None], default=None),
-            "most_demotions_of_a_stage": max([r["most_demotions_of_a_stage"] for r in rows], default=0)}
+            "most_demotions_of_a_stage": max([r["most_demotions_of_a_stage"] for r in rows], default=0),
+            **heldout}
 
 
-def report(paths: list[Path], json_path: str | None) -> list[dict]:
+def report(paths: list[Path], json_path: str | None, heldout: int = 0) -> list[dict]:
     rows = [analyse_run(run) for root in paths for run in run_folders(root)]
-    print_table(rows, COLUMNS)
+    if heldout:
+        add_heldout(rows, heldout)
+    print_table(rows, COLUMNS + (HELDOUT_COLUMNS if heldout else []))
     summary = summarize(rows)
     print(f"best/ grade S: {summary['best_S']} of {summary['seeds']} seeds; below A: {summary['best_below_A']}; "
           f"median env steps to validation S: {summary['median_val_S_M']}M; worst budget-expiry share after a "
           f"promotion: {summary['worst_expiry_after_promotion']}; most demotions of one stage: "
-          f"{summary['most_demotions_of_a_stage']}")
+          f"{summary['most_demotions_of_a_stage']}" + "".join(
+              f"; lowest {c.removeprefix('min_')}: {v:.3f}" for c, v in summary.items()
+              if c.startswith("min_") and v is not None))
     write_json(json_path, {"rows": rows, "summary": summary})
     return rows
 
@@ -197,9 +229,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--sweep", action="store_true", help="all seeds in one compiled sweep")
     p.add_argument("--analyse", nargs="+", default=None, help="only analyse these run folders")
     p.add_argument("--json", default=None)
+    p.add_argument("--heldout", type=int, default=0, metavar="N",
+                   help="also score every best/ on N held-out random and random_max courses (1000 is the target's)")
     args = p.parse_args(argv)
     if args.analyse:
-        report([Path(a) for a in args.analyse], args.json)
+        report([Path(a) for a in args.analyse], args.json, args.heldout)
         return
     if not args.out:
         p.error("--out is required to train (or --analyse RUN...)")
@@ -207,7 +241,7 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
     train_seeds(out, seeds, args.sweep, flags)
-    report([out], args.json or str(out / "reliability.json"))
+    report([out], args.json or str(out / "reliability.json"), args.heldout)
 
 
 if __name__ == "__main__":

@@ -32,12 +32,21 @@ EVENTS = ["python up", "imports done", "config resolved", "env built", "state in
 # Runs inside the child: the CLI's main() with timestamps at the stage boundaries.
 CHILD = r'''
 import json, os, sys, time
+from collections import defaultdict
+totals = defaultdict(float)  # JAX's own compile-pipeline timers and cache counters, cumulative
 def mark(event):
-    print("@@startup " + json.dumps({"event": event, "t": time.time()}), flush=True)
+    print("@@startup " + json.dumps({"event": event, "t": time.time(), "jax": dict(totals)}), flush=True)
 mark("python up")
 from icarus_jax.runtime import configure
 configure()
 import jax
+import jax.monitoring
+def _duration(event, secs, **_):
+    totals[event.rsplit("/", 1)[-1]] += secs
+def _count(event, **_):
+    totals[event.rsplit("/", 1)[-1]] += 1
+jax.monitoring.register_event_duration_secs_listener(_duration)
+jax.monitoring.register_event_listener(_count)
 from icarus_jax.train import cli, loop
 mark("imports done")
 
@@ -90,16 +99,18 @@ def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool) -> di
                           env=env, capture_output=True, text=True, cwd=os.getcwd())
     end = time.time()
     times = {"launch": launch}
+    jax_totals: dict[str, dict] = {}
     for line in proc.stdout.splitlines():
         if line.startswith(MARK):
             ev = json.loads(line[len(MARK):])
             times[ev["event"]] = ev["t"]
+            jax_totals[ev["event"]] = ev.get("jax", {})
     if proc.returncode != 0:
         sys.stderr.write(proc.stdout[-3000:] + proc.stderr[-3000:])
         raise SystemExit(f"{label} run failed (exit {proc.returncode})")
     times.setdefault("exit", end)
     return {"label": label, "since_launch_s": {k: v - launch for k, v in times.items() if k != "launch"},
-            "wall_s": end - launch, "cache_files": sum(1 for _ in cache_dir.rglob("*") if _.is_file())}
+            "jax": jax_totals, "wall_s": end - launch, "cache_files": sum(1 for _ in cache_dir.rglob("*") if _.is_file())}
 
 
 def main() -> None:
@@ -135,6 +146,18 @@ def main() -> None:
           f"(seconds since launch, and +s for the stage itself)")
     cols = ["stage done"] + [f"{r['label']} s" for r in results] + [f"{r['label']} +s" for r in results]
     print_table(rows, cols)
+    # Where each run's time went inside JAX, up to the first chunk's results: tracing to a jaxpr,
+    # lowering to MLIR, XLA compilation (cache misses), reading compiled programs from the cache.
+    jrows = []
+    for r in results:
+        t = r["jax"].get("first chunk done") or r["jax"].get("exit") or {}
+        jrows.append({"run": r["label"], "trace s": f"{t.get('jaxpr_trace_duration', 0):.2f}",
+                      "lower s": f"{t.get('jaxpr_to_mlir_module_duration', 0):.2f}",
+                      "compile s": f"{t.get('backend_compile_duration', 0):.2f}",
+                      "cache read s": f"{t.get('cache_retrieval_time_sec', 0):.2f}",
+                      "cache hits": int(t.get("cache_hits", 0)), "cache misses": int(t.get("cache_misses", 0))})
+    print("\ninside JAX, launch to the first chunk's results (summed over every program)")
+    print_table(jrows, list(jrows[0]))
     from bench.common import device_info
     write_json(args.json, {"bench": "startup", "info": device_info(), "args": vars(args), "runs": results})
 
