@@ -215,6 +215,18 @@ def training_track(config: Any) -> Track | None:
         raise ConfigError(f"track={config.track!r}: {err}") from None
 
 
+def track_file_digest(name_or_path: str) -> str | None:
+    """A digest of the track file a config names (None for no track or a built-in one, which is
+    package data): a training program closes over the file's gates."""
+    text = str(name_or_path)
+    if not text or text in BUILTIN_TRACKS:
+        return None
+    try:
+        return hashlib.sha256(pathlib.Path(text).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 # -- reading ---------------------------------------------------------------------------------
 
 def load_track(name_or_path: str | pathlib.Path) -> Track:

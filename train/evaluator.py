@@ -26,7 +26,7 @@ from icarus_jax.eval.kpis import summarize
 from icarus_jax.eval.rollout import rollout_fn
 from icarus_jax.eval.selection import SELECTION_RULE, pooled_kpis, validation_sets
 from icarus_jax.train.networks import DeterministicPolicy
-from icarus_jax.train.policy import networks_for
+from icarus_jax.train.policy import modules_for
 
 
 def _abstract(tree):
@@ -38,7 +38,7 @@ class PeriodicEvaluator:
 
     def __init__(self, config: TrainConfig, n_seeds: int | None = None, course: EvalCourse = "track_alpha",
                  max_steps: int | None = None):
-        policy = DeterministicPolicy(networks_for(config)[0])
+        policy = DeterministicPolicy(modules_for(config))
         course = resolve_course(course)  # a run trained for a track scores that track
         max_steps = default_max_steps(course) if max_steps is None else max_steps
         self.course, self.max_steps, self.action_mode = course, max_steps, config.action_mode

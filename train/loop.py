@@ -246,7 +246,7 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
     checkpointers.append(checkpointer)
     config, history, changes = open_run(config, run_dir, resume, overrides, log)
     checkpointer.keep = config.keep_checkpoints
-    ts = init_train_state(fresh_state_config(config, resume), env_for(config))
+    ts = init_train_state(fresh_state_config(config, resume), env_for(config), keep_traced=True)
     wall_offset = 0.0
     if resume:
         ts, config, wall_offset = resume_state(checkpointer, ts, config, run_dir, history, changes,
@@ -256,7 +256,7 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
         evaluator = default_evaluator(config)
     mesh = make_mesh(config.devices)
     ts = shard_train_state(ts, mesh)
-    chunk = make_train_chunk(config, env, mesh=mesh, template=ts)
+    chunk = make_train_chunk(config, env, mesh=mesh, template=ts, keep_traced=True)
     bar = (ProgressBar(total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration,
                        start_steps=int(ts.env_steps)) if show_progress else None)
     hooks, keeper = standard_callbacks(config, run_dir, checkpointer, bar)

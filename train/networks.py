@@ -58,12 +58,17 @@ class Networks:
         return self.value.apply(params.value, obs)[..., 0]
 
 
+def make_modules(action_size: int, hidden: Sequence[int]) -> Networks:
+    """The two networks alone, without parameters (nothing is computed)."""
+    return Networks(policy=MLP(tuple(hidden), action_size, out_scale=0.01),
+                    value=MLP(tuple(hidden), 1, out_scale=1.0))
+
+
 def make_networks(obs_size: int, action_size: int, hidden: Sequence[int], key: jax.Array,
                   init_log_std: float) -> tuple[Networks, Params]:
     """Networks and freshly initialized parameters. The policy's last layer starts small, so the
     initial mean action is near zero: hover thrust and level flight."""
-    nets = Networks(policy=MLP(tuple(hidden), action_size, out_scale=0.01),
-                    value=MLP(tuple(hidden), 1, out_scale=1.0))
+    nets = make_modules(action_size, hidden)
     k_pi, k_v = jax.random.split(key)
     dummy = jnp.zeros((1, obs_size))
     params = Params(policy=nets.policy.init(k_pi, dummy), value=nets.value.init(k_v, dummy),

@@ -21,7 +21,7 @@ from icarus_jax.config import TrainConfig, split_run_config
 from icarus_jax.envs.env import ACTION_SIZE
 from icarus_jax.envs.observation import OBS_SIZE
 from icarus_jax.runfiles import RunFileError, atomic_write, file_digest, read_json
-from icarus_jax.train.networks import DeterministicPolicy, Networks, Params, make_networks
+from icarus_jax.train.networks import DeterministicPolicy, Networks, Params, make_modules, make_networks
 
 POLICY_PARAMS = "policy.msgpack"
 POLICY_META = "policy.json"
@@ -33,6 +33,11 @@ def networks_for(config: TrainConfig, key: jax.Array | None = None) -> tuple[Net
     networks or the parameters' shapes are wanted)."""
     key = jax.random.PRNGKey(0) if key is None else key
     return make_networks(OBS_SIZE, ACTION_SIZE, config.hidden, key, config.init_log_std)
+
+
+def modules_for(config: TrainConfig) -> Networks:
+    """The config's networks without parameters (what a compiled step or evaluator applies)."""
+    return make_modules(ACTION_SIZE, config.hidden)
 
 
 def save_policy(directory: str | os.PathLike, params: Params, config: TrainConfig,

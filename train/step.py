@@ -10,7 +10,6 @@ calls back to Python.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Callable
 
 import jax
@@ -22,17 +21,19 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from icarus_jax.config import TrainConfig
+from icarus_jax.program_cache import cached_jit
 from icarus_jax.errors import ConfigError
 from icarus_jax.envs.curriculum import (
     CurriculumState, difficulty, init_curriculum, success_rate, update_curriculum, widen_windows, window_size)
 from icarus_jax.envs.env import RacingEnv
 from icarus_jax.envs.stages import StageTable
 from icarus_jax.envs.outcome import EpisodeOutcome
+from icarus_jax.envs.tracks import track_file_digest
 from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size, pool_reuse
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
 from icarus_jax.train.networks import Networks, Params, bounded_log_std, sample_action
-from icarus_jax.train.policy import initial_params, networks_for
+from icarus_jax.train.policy import initial_params, modules_for, networks_for
 
 
 DATA_AXIS = "data"
@@ -76,33 +77,54 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 
 def build(config: TrainConfig, env: RacingEnv) -> tuple[Networks, optax.GradientTransformation]:
-    nets, _ = networks_for(config)
-    return nets, make_optimizer(config)
+    return modules_for(config), make_optimizer(config)
 
 
-def init_train_state(config: TrainConfig, env: RacingEnv) -> TrainState:
+# Fields that only the host reads, or that reach the programs only through the TrainState's
+# values (the seed draws the initial state; init names its parameters): a change of these
+# reuses the traced programs of `program_key`.
+_HOST_ONLY_FIELDS = ("seed", "init", "total_steps", "checkpoint_every_chunks", "keep_checkpoints",
+                     "eval_every_chunks", "eval_episodes", "devices")
+
+
+def program_key(config: TrainConfig) -> dict:
+    """What the training programs close over besides the code (program_cache's `key`): the
+    config's fields that shape them, and the bytes of a track file the config names. A linear
+    learning-rate schedule reads total_steps, so there it stays in."""
+    fields = {k: v for k, v in config.to_json().items()
+              if k not in _HOST_ONLY_FIELDS or (k == "total_steps" and config.lr_schedule == "linear")}
+    return {"config": fields, "track_file": track_file_digest(config.track)}
+
+
+def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = False) -> TrainState:
     """Fresh parameters (or `config.init`'s, with a fresh optimizer), optimizer, env batch and
-    curriculum at `config.start_stage`, all from `config.seed`."""
-    key = jax.random.PRNGKey(config.seed)
-    key, k_net, k_env = jax.random.split(key, 3)
-    _, params = networks_for(config, k_net)
+    curriculum at `config.start_stage`, all from `config.seed`: one compiled program. With
+    `keep_traced` (the train CLI's runs) its traced form is kept on disk (program_cache), so a
+    second start neither traces nor compiles it; its arrays are then committed to the device,
+    as the cached chunk's are (`make_train_chunk`)."""
     loaded = initial_params(config)
-    params = params if loaded is None else jax.tree_util.tree_map(jnp.asarray, loaded)
-    optimizer = make_optimizer(config)
-    curriculum = init_curriculum(curriculum_table(config, env), config.start_stage, config.ramp_rungs)
-    reset = functools.partial(batch_env(config, env).reset, stage=config.start_stage,
-                              difficulty=difficulty(curriculum, config.ramp_rungs))
-    env_state = jax.jit(reset)(jax.random.split(k_env, config.num_envs))
-    ts = TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,
-                      curriculum=curriculum, key=key,
-                      iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
+    loaded = None if loaded is None else jax.tree_util.tree_map(jnp.asarray, loaded)
+    table, train_env, optimizer = curriculum_table(config, env), batch_env(config, env), make_optimizer(config)
+
+    def fresh(key: jax.Array, loaded_params: Params | None) -> TrainState:
+        key, k_net, k_env = jax.random.split(key, 3)
+        params = networks_for(config, k_net)[1] if loaded_params is None else loaded_params
+        curriculum = init_curriculum(table, config.start_stage, config.ramp_rungs)
+        env_state = train_env.reset(jax.random.split(k_env, config.num_envs), stage=config.start_stage,
+                                    difficulty=difficulty(curriculum, config.ramp_rungs))
+        return TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,
+                          curriculum=curriculum, key=key,
+                          iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
+
+    init = cached_jit(fresh, "init", program_key(config)) if keep_traced else jax.jit(fresh)
+    ts = init(jax.random.PRNGKey(config.seed), loaded)
     return unalias(ts)
 
 
-def init_sweep_state(config: TrainConfig, env: RacingEnv, seeds: list[int]) -> TrainState:
+def init_sweep_state(config: TrainConfig, env: RacingEnv, seeds: list[int], keep_traced: bool = False) -> TrainState:
     """TrainStates of `seeds` stacked along a leading axis; entry k is exactly
     `init_train_state` of `config` with seed `seeds[k]`."""
-    states = [init_train_state(dataclasses.replace(config, seed=int(s)), env) for s in seeds]
+    states = [init_train_state(dataclasses.replace(config, seed=int(s)), env, keep_traced) for s in seeds]
     return stack_states(states)
 
 
@@ -312,13 +334,15 @@ def shard_train_state(ts: TrainState, mesh: Mesh | None) -> TrainState:
 
 def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None = None,
                      mesh: Mesh | None = None, template: TrainState | None = None,
-                     sweep: bool = False):
+                     sweep: bool = False, keep_traced: bool = False):
     """jit of a lax.scan of the train step over a chunk of iterations; the state is donated.
 
     Returns per-iteration metrics stacked along a leading axis of length `iterations`. With a
     mesh (and a `template` state to read the tree from), the env batch stays sharded across calls.
     With `sweep`, the chunk is vmapped over a leading seed axis of the state (`init_sweep_state`)
-    and the metrics gain that axis in front: one compiled program trains every seed.
+    and the metrics gain that axis in front: one compiled program trains every seed. With
+    `keep_traced` (the train CLI's runs, on one device) the traced chunk is kept on disk beside
+    the compilation cache, and a later start of the same run reads it back (`program_cache`).
     """
     train_step = make_train_step(config, env)
     n = iterations or config.iterations_per_chunk
@@ -329,8 +353,12 @@ def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None
     if sweep:
         if mesh is not None:
             raise ConfigError(f"devices={config.devices!r}: a seed sweep runs on one device")
+        if keep_traced:
+            return cached_jit(jax.vmap(chunk), f"sweep_chunk{n}", program_key(config), donate=True)
         return jax.jit(jax.vmap(chunk), donate_argnums=0)
     if mesh is None:
+        if keep_traced:
+            return cached_jit(chunk, f"chunk{n}", program_key(config), donate=True)
         return jax.jit(chunk, donate_argnums=0)
     if template is None:
         raise ValueError("make_train_chunk: a sharded chunk needs a template TrainState")

@@ -117,7 +117,7 @@ def _sweep_locked(config, run_dir, cleanup, checkpointers, n_seeds, resume, over
     config = dataclasses.replace(opened[0][0], seed=seeds[0])
     dirs = [seed_dir(run_dir, s) for s in seeds]
     checkpointers += [TrainCheckpointer(d, keep=config.keep_checkpoints, log=log) for d in dirs]
-    ts = init_sweep_state(fresh_state_config(config, resume), env_for(config), seeds)
+    ts = init_sweep_state(fresh_state_config(config, resume), env_for(config), seeds, keep_traced=True)
     wall_offset = 0.0
     if resume:
         ts, config, wall_offset = _resume(ts, seeds, opened, checkpointers, dirs, overrides, log)
@@ -125,7 +125,7 @@ def _sweep_locked(config, run_dir, cleanup, checkpointers, n_seeds, resume, over
     configs = [dataclasses.replace(config, seed=s) for s in seeds]
     if evaluator is None and config.eval_every_chunks > 0:
         evaluator = default_evaluator(config, n_seeds=len(seeds))
-    chunk = make_train_chunk(config, env, sweep=True)
+    chunk = make_train_chunk(config, env, sweep=True, keep_traced=True)
     total = total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration
     start_iteration = int(np.min(np.asarray(ts.iteration)))
     bar = SweepProgressBar(total, seeds, start_steps=start_iteration * config.steps_per_iteration) \

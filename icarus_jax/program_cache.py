@@ -1,0 +1,182 @@
+"""Traced programs kept on disk, so that a second start of the same run skips Python tracing.
+
+JAX's persistent compilation cache (`runtime.enable_compile_cache`) keeps compiled XLA programs,
+but it is keyed on the traced program: every process still traces the training chunk and the
+env's reset in Python before it can look the compiled program up, and on a CPU that tracing is
+most of a warm start. `cached_jit(fn, name, key)` is `jax.jit(fn)` whose traced program
+(`jax.export`'s serialized StableHLO) is kept in `<compilation cache>/traced/`; a later process
+with the same key, code and argument shapes reads it back instead of tracing `fn`, and the
+compilation cache then finds its compiled program.
+
+The file's name is a digest of everything the traced program depends on:
+- `key`: what the caller's closure depends on (the run's config, a track file's bytes);
+- the source and data files of the icarus_jax package, and the versions of JAX, jaxlib, MuJoCo,
+  MJX, Flax, Optax, Brax and NumPy;
+- the backend, its devices and the JAX settings that change tracing (x64, matmul precision, PRNG);
+- the arguments' tree structure, shapes and dtypes.
+A file that cannot be read back is traced again and rewritten; nothing here can fail a run.
+The cache is on exactly when the compilation cache is (off with `ICARUS_JAX_NO_COMPILE_CACHE=1`).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.metadata
+import importlib.util
+import json
+import os
+import pickle
+import re
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+
+FORMAT = 1  # bump when the file layout changes
+SUFFIX = ".jaxprog"
+_PACKAGES = ("icarus_jax", "icarus_jax.envs", "icarus_jax.train", "icarus_jax.eval", "icarus_jax.export")
+_VERSIONED = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "brax", "numpy")
+_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_default_prng_impl",
+          "jax_threefry_partitionable", "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion")
+
+
+def cache_dir() -> Path | None:
+    """Where traced programs go: `traced/` inside the compilation cache in use, if any."""
+    current = jax.config.jax_compilation_cache_dir
+    return Path(current) / "traced" if current else None
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """A digest of the package's files (sources and data) and of the libraries' versions."""
+    h = hashlib.sha256()
+    for name in _PACKAGES:
+        spec = importlib.util.find_spec(name)
+        for root in (spec.submodule_search_locations or []) if spec else []:
+            for path in sorted(Path(root).rglob("*")):
+                if path.is_file() and "__pycache__" not in path.parts and path.suffix != ".pyc":
+                    h.update(str(path.relative_to(root)).encode())
+                    h.update(path.read_bytes())
+    for dist in _VERSIONED:
+        try:
+            h.update(f"{dist}={importlib.metadata.version(dist)}".encode())
+        except importlib.metadata.PackageNotFoundError:
+            h.update(f"{dist}=absent".encode())
+    return h.hexdigest()
+
+
+def _avals(leaves: list) -> list:
+    return [(tuple(jax.typeof(x).shape), str(jax.typeof(x).dtype), bool(jax.typeof(x).weak_type))
+            for x in leaves]
+
+
+# Static data in a tree (MJX's contact metadata) prints with its object's address, which differs
+# between processes; what it holds follows from the code and the key.
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
+def program_digest(name: str, key: Any, treedef: Any, leaves: list) -> str:
+    """The file name's digest (see the module docstring)."""
+    devices = jax.devices()
+    doc = {"format": FORMAT, "name": name, "key": key, "code": code_digest(),
+           "backend": [jax.default_backend(), devices[0].device_kind, len(devices)],
+           "flags": [str(getattr(jax.config, f, None)) for f in _FLAGS],
+           "tree": _ADDRESS.sub("", str(treedef)), "avals": _avals(leaves)}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+class CachedProgram:
+    """`jax.jit(fn)` (every argument donated when `donate`) with its traced program on disk."""
+
+    def __init__(self, fn: Callable, name: str, key: Any, donate: bool):
+        self.fn, self.name, self.key, self.donate = fn, name, key, donate
+        self._entries: dict[Any, tuple[Callable, Any]] = {}  # input treedef -> (flat jit, out treedef)
+        self._plain: Callable | None = None
+        self.loaded = 0  # programs read back from disk (the tests and bench.startup read these)
+        self.traced = 0
+
+    def __call__(self, *args):
+        if cache_dir() is None:  # no cache in use: exactly jax.jit
+            if self._plain is None:
+                self._plain = jax.jit(self.fn, donate_argnums=tuple(range(len(args))) if self.donate else ())
+            return self._plain(*args)
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        # An exported program's results are committed to its device; committing every argument
+        # too gives a state from the host (a resume) and one from a previous call one signature,
+        # so the program compiles once. Arrays already there are not copied.
+        leaves = jax.device_put(leaves, jax.devices()[0])
+        entry = self._entries.get(treedef)
+        if entry is None:
+            entry = self._entries[treedef] = self._build(treedef, leaves)
+        flat, out_treedef = entry
+        return jax.tree_util.tree_unflatten(out_treedef, flat(*leaves))
+
+    def _cache_size(self) -> int:
+        """Compiled programs, as `jax.jit(...)._cache_size()` counts them."""
+        plain = self._plain._cache_size() if self._plain is not None else 0
+        return plain + sum(flat._cache_size() for flat, _ in self._entries.values())
+
+    def _jit(self, fn: Callable, n: int) -> Callable:
+        return jax.jit(fn, donate_argnums=tuple(range(n)) if self.donate else ())
+
+    def _build(self, treedef: Any, leaves: list) -> tuple[Callable, Any]:
+        folder = cache_dir()
+        path = folder / f"{self.name}-{program_digest(self.name, self.key, treedef, leaves)}{SUFFIX}"
+        try:
+            doc = pickle.loads(path.read_bytes())
+            exported = jax.export.deserialize(bytearray(doc["exported"]))
+            self.loaded += 1
+            return self._jit(exported.call, len(leaves)), doc["out_treedef"]
+        except Exception:  # absent, partial or from another layout: trace it again
+            pass
+        out_treedef = []
+
+        def flat_fn(*flat_args):
+            out = self.fn(*jax.tree_util.tree_unflatten(treedef, flat_args))
+            out_leaves, out_tree = jax.tree_util.tree_flatten(out)
+            out_treedef.append(out_tree)
+            return out_leaves
+
+        self.traced += 1
+        exported = jax.export.export(jax.jit(flat_fn))(*leaves)
+        _write(path, {"exported": bytes(exported.serialize()), "out_treedef": out_treedef[0]})
+        # The program that runs is the exported one, on a cold start as on a warm one.
+        return self._jit(exported.call, len(leaves)), out_treedef[0]
+
+
+def _write(path: Path, doc: dict) -> None:
+    """Write atomically (a reader sees the whole file or none); an unwritable cache is skipped."""
+    tmp = None
+    try:
+        blob = pickle.dumps(doc)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)
+    except Exception:  # a full disk, a read-only cache, an unpicklable tree: run without it
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+_PROGRAMS: dict[str, CachedProgram] = {}  # one per name and key in this process
+_MAX_PROGRAMS = 32
+
+
+def cached_jit(fn: Callable, name: str, key: Any, *, donate: bool = False) -> CachedProgram:
+    """`jax.jit(fn)` whose traced program is kept on disk while the compilation cache is on.
+
+    `name` names the program's files; `key` (JSON-able) must change whenever what `fn` closes
+    over changes (the code and the arguments' shapes are in the digest already). Within a
+    process the same name and key give the same program, compiled once (a seed sweep builds
+    each seed's initial state with it)."""
+    ident = json.dumps([name, key, donate], sort_keys=True, default=str)
+    program = _PROGRAMS.get(ident)
+    if program is None:
+        if len(_PROGRAMS) >= _MAX_PROGRAMS:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        program = _PROGRAMS[ident] = CachedProgram(fn, name, key, donate)
+    return program

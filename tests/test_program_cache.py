@@ -1,0 +1,112 @@
+"""The traced-program cache (icarus_jax/program_cache.py): a later process reads a traced program
+back instead of tracing it, gets the same results, and anything it cannot read is traced again."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from icarus_jax import program_cache
+from icarus_jax.program_cache import CachedProgram
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    folder = tmp_path / "traced"
+    monkeypatch.setattr(program_cache, "cache_dir", lambda: folder)
+    monkeypatch.setattr(program_cache, "_PROGRAMS", {})
+    return folder
+
+
+def _affine(scale):
+    def f(tree):
+        return {"y": tree["x"] * scale + 1.0, "n": tree["n"] + 1}
+    return f
+
+
+def _untraceable(tree):
+    raise AssertionError("a program read back from disk must not be traced")
+
+
+ARGS = {"x": jnp.arange(4.0), "n": jnp.int32(2)}
+
+
+def test_a_second_program_reads_the_first_ones_file_and_is_not_traced(cache):
+    first = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    out = first(ARGS)
+    assert (first.traced, first.loaded) == (1, 0)
+    assert len(list(cache.glob("toy-*" + program_cache.SUFFIX))) == 1
+    # A new program object (as in a new process) with the same key: read back, never traced.
+    second = CachedProgram(_untraceable, "toy", {"scale": 3.0}, donate=False)
+    again = second(ARGS)
+    assert (second.traced, second.loaded) == (0, 1)
+    for got in (out, again):  # 3 * [0, 1, 2, 3] + 1, and 2 + 1
+        np.testing.assert_array_equal(np.asarray(got["y"]), [1.0, 4.0, 7.0, 10.0])
+        assert int(got["n"]) == 3
+    assert second._cache_size() == 1
+
+
+def test_another_key_or_argument_shape_is_traced_again(cache):
+    CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)(ARGS)
+    other = CachedProgram(_affine(2.0), "toy", {"scale": 2.0}, donate=False)
+    np.testing.assert_array_equal(np.asarray(other(ARGS)["y"]), [1.0, 3.0, 5.0, 7.0])
+    assert other.traced == 1
+    wider = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    out = wider({"x": jnp.arange(5.0), "n": jnp.int32(0)})
+    assert wider.traced == 1 and float(out["y"][4]) == 13.0
+    assert len(list(cache.glob("toy-*"))) == 3
+
+
+def test_a_damaged_file_is_traced_again_and_rewritten(cache):
+    CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)(ARGS)
+    (path,) = cache.glob("toy-*")
+    path.write_bytes(path.read_bytes()[:100])  # a save cut short
+    fresh = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    np.testing.assert_array_equal(np.asarray(fresh(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])
+    assert (fresh.traced, fresh.loaded) == (1, 0)
+    assert CachedProgram(_untraceable, "toy", {"scale": 3.0}, donate=False)(ARGS)["n"] == 3  # rewritten whole
+
+
+def test_an_unwritable_cache_only_costs_the_trace(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setattr(program_cache, "cache_dir", lambda: blocker / "traced")
+    program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    np.testing.assert_array_equal(np.asarray(program(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])
+
+
+def test_without_a_compilation_cache_it_is_plain_jit(monkeypatch, tmp_path):
+    monkeypatch.setattr(program_cache, "cache_dir", lambda: None)
+    program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=True)
+    x = {"x": jnp.arange(4.0), "n": jnp.int32(2)}
+    np.testing.assert_array_equal(np.asarray(program(x)["y"]), [1.0, 4.0, 7.0, 10.0])
+    assert (program.traced, program.loaded) == (0, 0) and program._cache_size() == 1
+
+
+def test_donated_arguments_are_consumed(cache):
+    program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=True)
+    x = {"x": jnp.arange(4.0), "n": jnp.int32(2)}
+    program(x)
+    # CPU may not reuse the buffer, but a donated argument is invalid after the call either way
+    assert x["x"].is_deleted()
+
+
+def test_same_name_and_key_in_one_process_share_one_program(cache):
+    a = program_cache.cached_jit(_affine(3.0), "toy", {"scale": 3.0})
+    b = program_cache.cached_jit(_untraceable, "toy", {"scale": 3.0})
+    assert a is b
+    assert program_cache.cached_jit(_affine(2.0), "toy", {"scale": 2.0}) is not a
+
+
+def test_the_digest_is_stable_across_object_addresses():
+    """MJX's static contact data prints with its object address; the digest must not see it."""
+    treedef = jax.tree_util.tree_structure({"a": 1})
+    leaves = [jnp.zeros(3)]
+    d1 = program_cache.program_digest("p", {"k": 1}, treedef, leaves)
+    assert d1 == program_cache.program_digest("p", {"k": 1}, treedef, leaves)
+    assert d1 != program_cache.program_digest("p", {"k": 2}, treedef, leaves)
+    assert d1 != program_cache.program_digest("p", {"k": 1}, treedef, [jnp.zeros(4)])
+    assert program_cache._ADDRESS.sub("", "Contact[(<W object at 0x7f8880278>, <W object at 0x7f88802784f0>)]") \
+        == "Contact[(<W object>, <W object>)]"
