@@ -20,6 +20,7 @@ The cache is on exactly when the compilation cache is (off with `ICARUS_JAX_NO_C
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import importlib.metadata
@@ -93,7 +94,7 @@ class CachedProgram:
 
     def __init__(self, fn: Callable, name: str, key: Any, donate: bool):
         self.fn, self.name, self.key, self.donate = fn, name, key, donate
-        self._entries: dict[Any, tuple[Callable, Any]] = {}  # input treedef -> (flat jit, out treedef)
+        self._entries: dict[Any, tuple[Callable, list]] = {}  # input treedef -> (flat jit, [out treedef])
         self._plain: Callable | None = None
         self.loaded = 0  # programs read back from disk (the tests and bench.startup read these)
         self.traced = 0
@@ -112,7 +113,8 @@ class CachedProgram:
         if entry is None:
             entry = self._entries[treedef] = self._build(treedef, leaves)
         flat, out_treedef = entry
-        return jax.tree_util.tree_unflatten(out_treedef, flat(*leaves))
+        out = flat(*leaves)  # a plain jit's first call fills its out_treedef box
+        return jax.tree_util.tree_unflatten(out_treedef[-1], out)
 
     def _cache_size(self) -> int:
         """Compiled programs, as `jax.jit(...)._cache_size()` counts them."""
@@ -127,9 +129,9 @@ class CachedProgram:
         path = folder / f"{self.name}-{program_digest(self.name, self.key, treedef, leaves)}{SUFFIX}"
         try:
             doc = pickle.loads(path.read_bytes())
-            exported = jax.export.deserialize(bytearray(doc["exported"]))
+            exported = _decode(doc)
             self.loaded += 1
-            return self._jit(exported.call, len(leaves)), doc["out_treedef"]
+            return self._jit(exported.call, len(leaves)), [doc["out_treedef"]]
         except Exception:  # absent, partial or from another layout: trace it again
             pass
         out_treedef = []
@@ -141,10 +143,32 @@ class CachedProgram:
             return out_leaves
 
         self.traced += 1
-        exported = jax.export.export(jax.jit(flat_fn))(*leaves)
-        _write(path, {"exported": bytes(exported.serialize()), "out_treedef": out_treedef[0]})
+        try:
+            exported = jax.export.export(jax.jit(flat_fn))(*leaves)
+        except Exception:  # a program jax.export cannot hold: run it as a plain jit
+            out_treedef.clear()
+            return self._jit(flat_fn, len(leaves)), out_treedef
+        try:
+            _write(path, {**_encode(exported), "out_treedef": out_treedef[0]})
+        except Exception:  # not serializable in this JAX: it still runs, only not kept
+            pass
         # The program that runs is the exported one, on a cold start as on a warm one.
-        return self._jit(exported.call, len(leaves)), out_treedef[0]
+        return self._jit(exported.call, len(leaves)), out_treedef
+
+
+def _encode(exported: Any) -> dict:
+    """jax.export's own serialization; without its optional `flatbuffers` package, a pickle of
+    the Exported (its derivative rule left out: training never differentiates through it)."""
+    try:
+        return {"encoding": "jax.export", "exported": bytes(exported.serialize())}
+    except ImportError:
+        return {"encoding": "pickle", "exported": pickle.dumps(dataclasses.replace(exported, _get_vjp=None))}
+
+
+def _decode(doc: dict) -> Any:
+    if doc["encoding"] == "pickle":
+        return pickle.loads(doc["exported"])
+    return jax.export.deserialize(bytearray(doc["exported"]))
 
 
 def _write(path: Path, doc: dict) -> None:

@@ -110,3 +110,22 @@ def test_the_digest_is_stable_across_object_addresses():
     assert d1 != program_cache.program_digest("p", {"k": 1}, treedef, [jnp.zeros(4)])
     assert program_cache._ADDRESS.sub("", "Contact[(<W object at 0x7f8880278>, <W object at 0x7f88802784f0>)]") \
         == "Contact[(<W object>, <W object>)]"
+
+
+def test_without_flatbuffers_the_program_is_kept_as_a_pickle(cache, monkeypatch):
+    """jax.export's serialization needs the optional `flatbuffers` package, which a plain
+    `pip install -e .` does not bring: the program is then kept as a pickle and still read back."""
+    def no_flatbuffers(self, *a, **k):
+        raise ImportError("Please install 'flatbuffers' in order to use Exported serialization")
+    monkeypatch.setattr(jax.export.Exported, "serialize", no_flatbuffers)
+    first = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    np.testing.assert_array_equal(np.asarray(first(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])
+    second = CachedProgram(_untraceable, "toy", {"scale": 3.0}, donate=False)
+    assert int(second(ARGS)["n"]) == 3 and second.loaded == 1
+
+
+def test_a_program_that_cannot_be_kept_still_runs(cache, monkeypatch):
+    monkeypatch.setattr(program_cache, "_encode", lambda exported: 1 / 0)
+    program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    np.testing.assert_array_equal(np.asarray(program(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])
+    assert not list(cache.glob("toy-*"))
