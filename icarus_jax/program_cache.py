@@ -92,8 +92,8 @@ def program_digest(name: str, key: Any, treedef: Any, leaves: list) -> str:
 class CachedProgram:
     """`jax.jit(fn)` (every argument donated when `donate`) with its traced program on disk."""
 
-    def __init__(self, fn: Callable, name: str, key: Any, donate: bool):
-        self.fn, self.name, self.key, self.donate = fn, name, key, donate
+    def __init__(self, fn: Callable, name: str, key: Any, donate: bool, keep: bool = True):
+        self.fn, self.name, self.key, self.donate, self.keep = fn, name, key, donate, keep
         self._entries: dict[Any, tuple[Callable, list]] = {}  # input treedef -> (flat jit, [out treedef])
         self._plain: Callable | None = None
         self.loaded = 0  # programs read back from disk (the tests and bench.startup read these)
@@ -125,10 +125,12 @@ class CachedProgram:
         return jax.jit(fn, donate_argnums=tuple(range(n)) if self.donate else ())
 
     def _build(self, treedef: Any, leaves: list) -> tuple[Callable, Any]:
-        folder = cache_dir()
-        path = folder / f"{self.name}-{program_digest(self.name, self.key, treedef, leaves)}{SUFFIX}"
+        path = None
+        if self.keep:
+            digest = program_digest(self.name, self.key, treedef, leaves)
+            path = cache_dir() / f"{self.name}-{digest}{SUFFIX}"
         try:
-            doc = pickle.loads(path.read_bytes())
+            doc = pickle.loads(path.read_bytes())  # (no path: a TypeError, and on to tracing)
             exported = _decode(doc)
             self.loaded += 1
             return self._jit(exported.call, len(leaves)), [doc["out_treedef"]]
@@ -149,7 +151,8 @@ class CachedProgram:
             out_treedef.clear()
             return self._jit(flat_fn, len(leaves)), out_treedef
         try:
-            _write(path, {**_encode(exported), "out_treedef": out_treedef[0]})
+            if path is not None:
+                _write(path, {**_encode(exported), "out_treedef": out_treedef[0]})
         except Exception:  # not serializable in this JAX: it still runs, only not kept
             pass
         # The program that runs is the exported one, on a cold start as on a warm one.
@@ -184,6 +187,13 @@ def _write(path: Path, doc: dict) -> None:
     except Exception:  # a full disk, a read-only cache, an unpicklable tree: run without it
         if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def exported_jit(fn: Callable, name: str, *, donate: bool = False) -> CachedProgram:
+    """`jax.jit(fn)` run through `jax.export` as `cached_jit`'s programs are, but not kept: for
+    callers whose closure no key describes (a custom env). Its XLA program is the same as the
+    kept one's for the same function, so the compilation cache serves both."""
+    return CachedProgram(fn, name, None, donate, keep=False)
 
 
 _PROGRAMS: dict[str, CachedProgram] = {}  # one per name and key in this process

@@ -129,3 +129,17 @@ def test_a_program_that_cannot_be_kept_still_runs(cache, monkeypatch):
     program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
     np.testing.assert_array_equal(np.asarray(program(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])
     assert not list(cache.glob("toy-*"))
+
+
+def test_an_unkept_program_writes_nothing_and_is_the_same_xla_program(cache):
+    """`exported_jit` (a custom env's chunk) keeps no file, and lowers to the module the kept
+    program runs, so the compilation cache serves both."""
+    unkept = program_cache.exported_jit(_affine(3.0), "toy")
+    np.testing.assert_array_equal(np.asarray(unkept(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])
+    assert not cache.exists() or not list(cache.iterdir())
+    kept = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    kept(ARGS)
+    leaves = jax.device_put(jax.tree_util.tree_leaves((ARGS,)), jax.devices()[0])
+    (flat_a, _), = unkept._entries.values()
+    (flat_b, _), = kept._entries.values()
+    assert flat_a.lower(*leaves).as_text() == flat_b.lower(*leaves).as_text()

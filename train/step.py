@@ -21,7 +21,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from icarus_jax.config import TrainConfig
-from icarus_jax.program_cache import cached_jit
+from icarus_jax.program_cache import cached_jit, exported_jit
 from icarus_jax.errors import ConfigError
 from icarus_jax.envs.curriculum import (
     CurriculumState, difficulty, init_curriculum, success_rate, update_curriculum, widen_windows, window_size)
@@ -101,7 +101,8 @@ def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = Fa
     curriculum at `config.start_stage`, all from `config.seed`: one compiled program. With
     `keep_traced` (the train CLI's runs) its traced form is kept on disk (program_cache), so a
     second start neither traces nor compiles it; its arrays are then committed to the device,
-    as the cached chunk's are (`make_train_chunk`)."""
+    as the cached chunk's are (`make_train_chunk`). Either way the program goes through
+    `jax.export`, so that a kept and an unkept one compile to one cached XLA program."""
     loaded = initial_params(config)
     loaded = None if loaded is None else jax.tree_util.tree_map(jnp.asarray, loaded)
     table, train_env, optimizer = curriculum_table(config, env), batch_env(config, env), make_optimizer(config)
@@ -116,7 +117,7 @@ def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = Fa
                           curriculum=curriculum, key=key,
                           iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
 
-    init = cached_jit(fresh, "init", program_key(config)) if keep_traced else jax.jit(fresh)
+    init = cached_jit(fresh, "init", program_key(config)) if keep_traced else exported_jit(fresh, "init")
     ts = init(jax.random.PRNGKey(config.seed), loaded)
     return unalias(ts)
 
@@ -342,7 +343,8 @@ def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None
     With `sweep`, the chunk is vmapped over a leading seed axis of the state (`init_sweep_state`)
     and the metrics gain that axis in front: one compiled program trains every seed. With
     `keep_traced` (the train CLI's runs, on one device) the traced chunk is kept on disk beside
-    the compilation cache, and a later start of the same run reads it back (`program_cache`).
+    the compilation cache, and a later start of the same run reads it back (`program_cache`);
+    without it the chunk still goes through `jax.export` (one XLA program for both forms).
     """
     train_step = make_train_step(config, env)
     n = iterations or config.iterations_per_chunk
@@ -355,11 +357,11 @@ def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None
             raise ConfigError(f"devices={config.devices!r}: a seed sweep runs on one device")
         if keep_traced:
             return cached_jit(jax.vmap(chunk), f"sweep_chunk{n}", program_key(config), donate=True)
-        return jax.jit(jax.vmap(chunk), donate_argnums=0)
+        return exported_jit(jax.vmap(chunk), f"sweep_chunk{n}", donate=True)
     if mesh is None:
         if keep_traced:
             return cached_jit(chunk, f"chunk{n}", program_key(config), donate=True)
-        return jax.jit(chunk, donate_argnums=0)
+        return exported_jit(chunk, f"chunk{n}", donate=True)
     if template is None:
         raise ValueError("make_train_chunk: a sharded chunk needs a template TrainState")
     shardings = state_shardings(template, mesh)
