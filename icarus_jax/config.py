@@ -221,13 +221,14 @@ PRESETS: dict[str, TrainConfig] = {
         eval_every_chunks=0, eval_episodes=8, max_episode_steps=400),
 }
 
-# The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 12M env
-# steps (BENCHMARKS.md, learning reliability: grade S by 6-10M steps on this CPU), a periodic
-# evaluation every 40 chunks (1.6M steps) so that best/ exists and can catch the first S.
+# The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 16M env
+# steps (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track Alpha at 8.2-13.1M
+# steps, 12M left seed 0 at A), a periodic evaluation every 40 chunks (1.6M steps) so that best/
+# exists and can catch the first S.
 CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=4,
                                              update_epochs=4, iterations_per_chunk=5,
                                              checkpoint_every_chunks=10, eval_every_chunks=40,
-                                             total_steps=12_000_000)
+                                             total_steps=16_000_000)
 
 
 def resolve_for_backend(config: TrainConfig, preset: str, backend: str,

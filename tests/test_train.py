@@ -258,7 +258,7 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     from icarus_jax.train.cli import expected_duration
 
     cpu = resolve_for_backend(PRESETS["default"], "default", "cpu", set())
-    assert (cpu.num_envs, cpu.total_steps) == (256, 12_000_000)
+    assert (cpu.num_envs, cpu.total_steps) == (256, 16_000_000)
     assert 0 < cpu.eval_every_chunks * cpu.iterations_per_chunk * cpu.steps_per_iteration < cpu.total_steps
     # fields the user set are kept; the GPU and other presets are untouched
     mine = resolve_for_backend(dataclasses.replace(PRESETS["default"], total_steps=123), "default", "cpu",

@@ -20,10 +20,11 @@ EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last g
 
 # What the default preset's run took, launch to exit, on the machines it was measured on
 # (BENCHMARKS.md): seconds per million env steps, and the machine. Printed as the expected duration.
-# CPU: 2026-12-17, 12M steps in 892 s launch to exit (bench.reliability, seed 0, quiet 2-core
-# CPU); GPU: 2026-12-14, 200M steps in a 75 s loop plus 25 s warm start-up.
+# CPU: 2026-12-20, 16M steps in 534 s launch to exit (bench.reliability's seed 1, the slowest
+# clean run of three, quiet 2-core CPU; the same machine type ran 2.2x slower on 2026-12-17);
+# GPU: 2026-12-14, 200M steps in a 75 s loop plus 25 s warm start-up.
 MEASURED_DEFAULT_RUN = {
-    "cpu": (74.0, "a 2-core CPU"),
+    "cpu": (33.4, "a 2-core CPU"),
     "gpu": (0.50, "one H100"),
 }
 SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "hidden", "action_mode")
