@@ -58,7 +58,7 @@ def _cli_cmd(*args) -> list[str]:
 
 class _Reference:
     """The uninterrupted run of ITERS iterations, started at once in its own process (it trains
-    beside the first test's kills) and waited for by the tests that read it."""
+    while the module's other tests set up) and waited for by the tests that read it."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -132,6 +132,10 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_p
     resume), a torn metrics line is left as a kill would, and before the last resume the newest
     checkpoint's array file is truncated. Every resume must succeed, and the run must end in the
     uninterrupted run's state, bit for bit."""
+    # The uninterrupted run first: beside it, the first kill's process would compile the same
+    # programs at the same time (on CI's 2 cores, beside the other test worker); after it, every
+    # process here starts from the compilation cache, as a resumed user run does.
+    reference_run.done()
     rng = random.Random(2024)
     plan = ["startup"] * 5 + ["training"] * 2 + ["save"] * 3
     rng.shuffle(plan)
