@@ -10,6 +10,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -31,27 +32,40 @@ def _fmt_count(n: float) -> str:
 
 
 class ProgressBar:
-    """One line per update: a bar over env steps with steps/s, stage, success and ETA.
+    """One line per update: a bar over env steps with steps/s, stage, success and ETA (both
+    measured from the first update on, which follows the compile).
 
     On a terminal the line is redrawn in place; elsewhere (logs, notebooks in CI) each update is
     its own line so nothing is lost.
     """
 
-    def __init__(self, total_steps: int, start_steps: int = 0, stream: TextIO | None = None, width: int = 24):
+    def __init__(self, total_steps: int, start_steps: int = 0, stream: TextIO | None = None, width: int = 24,
+                 clock: Callable[[], float] = time.monotonic):
         self.total = max(int(total_steps), 1)
         self.start_steps = start_steps
         self.stream = stream or sys.stdout
         self.width = width
-        self.t0 = time.monotonic()
+        self.clock = clock
+        self.t0 = clock()
+        self._first: tuple[float, float] | None = None  # (time, steps) of the first line
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
 
     def line(self, steps: float, metrics: dict[str, float]) -> str:
-        elapsed = time.monotonic() - self.t0
-        rate = (steps - self.start_steps) / elapsed if elapsed > 0 else 0.0
+        now = self.clock()
+        elapsed = now - self.t0
+        # The first line comes after the compile: the rate and the ETA are measured from it, so
+        # that minutes of compiling do not show as a slow run (an ETA of hours at the start).
+        if self._first is None:
+            self._first = (now, steps)
+            rate = (steps - self.start_steps) / elapsed if elapsed > 0 else 0.0
+            eta = float("inf")
+        else:
+            t1, s1 = self._first
+            rate = (steps - s1) / (now - t1) if now > t1 else 0.0
+            eta = (self.total - steps) / rate if rate > 0 else float("inf")
         frac = min(steps / self.total, 1.0)
         filled = int(frac * self.width)
         bar = "#" * filled + "-" * (self.width - filled)
-        eta = (self.total - steps) / rate if rate > 0 else float("inf")
         return (f"[{bar}] {100 * frac:5.1f}% {_fmt_count(steps)}/{_fmt_count(self.total)} steps "
                 f"| {_fmt_count(rate)}/s | stage {int(metrics.get('curriculum/stage', 0))} "
                 f"| success {metrics.get('curriculum/success_rate', 0.0):.2f} "
