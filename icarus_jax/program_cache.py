@@ -129,13 +129,13 @@ class CachedProgram:
         if self.keep:
             digest = program_digest(self.name, self.key, treedef, leaves)
             path = cache_dir() / f"{self.name}-{digest}{SUFFIX}"
-        try:
-            doc = pickle.loads(path.read_bytes())  # (no path: a TypeError, and on to tracing)
-            exported = _decode(doc)
-            self.loaded += 1
-            return self._jit(exported.call, len(leaves)), [doc["out_treedef"]]
-        except Exception:  # absent, partial or from another layout: trace it again
-            pass
+            try:
+                doc = pickle.loads(path.read_bytes())
+                exported = _decode(doc)
+                self.loaded += 1
+                return self._jit(exported.call, len(leaves)), [doc["out_treedef"]]
+            except Exception:  # absent, partial or from another layout: trace it again
+                pass
         out_treedef = []
 
         def flat_fn(*flat_args):
@@ -150,11 +150,11 @@ class CachedProgram:
         except Exception:  # a program jax.export cannot hold: run it as a plain jit
             out_treedef.clear()
             return self._jit(flat_fn, len(leaves)), out_treedef
-        try:
-            if path is not None:
+        if path is not None:
+            try:
                 _write(path, {**_encode(exported), "out_treedef": out_treedef[0]})
-        except Exception:  # not serializable in this JAX: it still runs, only not kept
-            pass
+            except Exception:  # not serializable in this JAX: it still runs, only not kept
+                pass
         # The program that runs is the exported one, on a cold start as on a warm one.
         return self._jit(exported.call, len(leaves)), out_treedef
 

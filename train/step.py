@@ -96,6 +96,14 @@ def program_key(config: TrainConfig) -> dict:
     return {"config": fields, "track_file": track_file_digest(config.track)}
 
 
+def _program(fn: Callable, name: str, config: TrainConfig, keep_traced: bool, donate: bool = False):
+    """One of the training programs, through `jax.export`: kept on disk under `program_key(config)`
+    for the train CLI's runs (`keep_traced`), else in memory only (a caller's own env)."""
+    if keep_traced:
+        return cached_jit(fn, name, program_key(config), donate=donate)
+    return exported_jit(fn, name, donate=donate)
+
+
 def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = False) -> TrainState:
     """Fresh parameters (or `config.init`'s, with a fresh optimizer), optimizer, env batch and
     curriculum at `config.start_stage`, all from `config.seed`: one compiled program. With
@@ -117,7 +125,7 @@ def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = Fa
                           curriculum=curriculum, key=key,
                           iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
 
-    init = cached_jit(fresh, "init", program_key(config)) if keep_traced else exported_jit(fresh, "init")
+    init = _program(fresh, "init", config, keep_traced)
     ts = init(jax.random.PRNGKey(config.seed), loaded)
     return unalias(ts)
 
@@ -355,13 +363,9 @@ def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None
     if sweep:
         if mesh is not None:
             raise ConfigError(f"devices={config.devices!r}: a seed sweep runs on one device")
-        if keep_traced:
-            return cached_jit(jax.vmap(chunk), f"sweep_chunk{n}", program_key(config), donate=True)
-        return exported_jit(jax.vmap(chunk), f"sweep_chunk{n}", donate=True)
+        return _program(jax.vmap(chunk), f"sweep_chunk{n}", config, keep_traced, donate=True)
     if mesh is None:
-        if keep_traced:
-            return cached_jit(chunk, f"chunk{n}", program_key(config), donate=True)
-        return exported_jit(chunk, f"chunk{n}", donate=True)
+        return _program(chunk, f"chunk{n}", config, keep_traced, donate=True)
     if template is None:
         raise ValueError("make_train_chunk: a sharded chunk needs a template TrainState")
     shardings = state_shardings(template, mesh)
