@@ -21,6 +21,11 @@ BOUNDS_MARGIN_M = 6.0  # how far beyond the course's box the drone may stray
 CEILING_MARGIN_M = 6.0
 PARKED_Z_M = -10.0  # unused gate slots are parked under the floor
 _TURN_BIAS_STREAM = 0x7B1A5  # folds a course's mean-turn draw out of its key
+# ... and the draws added after it, each from its own stream, so that a stage which leaves their
+# fields at 0 draws exactly the courses it drew before they existed
+_TURN_FLIP_STREAM = 0x7B1A6
+_SPACING_STREAM = 0x7B1A7
+_CLIMB_STREAM = 0x7B1A8
 
 # Track Alpha: the fixed evaluation course of the seed's harness.
 TRACK_ALPHA_N_GATES = 10
@@ -108,13 +113,26 @@ def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
     # random: a walk of `spacing` steps turning up to `max_turn_deg` per gate about the course's
     # mean turn, drawn once per course within +-`turn_bias_deg` (arcs and circles both ways). Its
     # key is folded out of the course's, so courses without a bias draw as they always have.
+    # With `turn_flip` the mean turn changes sign at a random gate (2 .. n-2) of that share of
+    # courses: S-bends, and where the turns are sharp, a path that crosses itself (a figure-8).
+    # `spacing_noise` varies each step's length and `climb_m` walks the altitude too, within
+    # [1 m, 2 x height - 1 m] (the nominal height in the middle of the band).
     max_turn = stage.max_turn_deg * jnp.pi / 180
     turns = jax.random.uniform(k_turn, (max_gates,), minval=-max_turn, maxval=max_turn)
     bias = jax.random.uniform(jax.random.fold_in(key, _TURN_BIAS_STREAM), (), minval=-1.0, maxval=1.0)
-    turns = turns + bias * stage.turn_bias_deg * jnp.pi / 180
+    k_flip, k_flip_at = jax.random.split(jax.random.fold_in(key, _TURN_FLIP_STREAM))
+    flip_at = jax.random.randint(k_flip_at, (), 2, jnp.maximum(n - 1, 3))
+    flipped = (jax.random.uniform(k_flip, ()) < stage.turn_flip) & (i >= flip_at)
+    turns = turns + bias * stage.turn_bias_deg * jnp.pi / 180 * jnp.where(flipped, -1.0, 1.0)
     heading = jnp.cumsum(turns.at[0].set(turns[0] * 0.5))
-    steps = stage.spacing * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)
+    step_len = stage.spacing * (1.0 + stage.spacing_noise * jax.random.uniform(
+        jax.random.fold_in(key, _SPACING_STREAM), (max_gates,), minval=-1.0, maxval=1.0))
+    steps = step_len[:, None] * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)
     walk = jnp.cumsum(steps, axis=0) + jnp.array([0.0, 0.0, 1.0]) * stage.height
+    climbs = stage.climb_m * jax.random.uniform(jax.random.fold_in(key, _CLIMB_STREAM), (max_gates,),
+                                                minval=-1.0, maxval=1.0)
+    climbed = jnp.clip(stage.height + jnp.cumsum(climbs), 1.0, 2.0 * stage.height - 1.0)
+    walk = walk.at[:, 2].set(jnp.where(stage.climb_m > 0, climbed, walk[:, 2]))
     # circle: Track Alpha's family, radius chosen so neighbouring gates are `spacing` apart.
     radius = stage.spacing / (2 * jnp.sin(jnp.pi / n))
     c_pos, c_yaw, c_start, c_start_yaw = _circle(n, radius, stage.height, max_gates)

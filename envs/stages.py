@@ -41,6 +41,9 @@ class StageConfig:
     lateral_m: float = 0.0  # slalom: the gates' alternating y offset
     max_turn_deg: float = 0.0  # random: the walk's largest turn per gate about the course's mean turn
     turn_bias_deg: float = 0.0  # random: each course's mean turn per gate, uniform +- this (sustained turns)
+    turn_flip: float = 0.0  # random: chance that a course's mean turn changes sign at a random gate (S-bends, crossings)
+    spacing_noise: float = 0.0  # random: each gate-to-gate step's length, fractional +- on spacing
+    climb_m: float = 0.0  # random: each gate's altitude step from the previous, uniform +- (climbs and drops)
     height: float = 2.0  # m, nominal gate-centre altitude
     gate_size: float = 1.0  # m, square aperture side
     # per-reset randomization
@@ -78,6 +81,9 @@ class StageConfig:
         need(self.spacing > 0, "spacing", "> 0")
         need(0 <= self.max_turn_deg <= 180, "max_turn_deg", "in [0, 180] degrees")
         need(0 <= self.turn_bias_deg <= 90, "turn_bias_deg", "in [0, 90] degrees")
+        need(0 <= self.turn_flip <= 1, "turn_flip", "in [0, 1]")
+        need(0 <= self.spacing_noise <= 0.9, "spacing_noise", "in [0, 0.9]")
+        need(0 <= self.climb_m <= 5, "climb_m", "in [0, 5] m")
         need(self.height >= 0.5, "height", ">= 0.5 m")
         need(self.gate_size > 0.3, "gate_size", "> 0.3 m")
         for f in ("pos_noise_xy", "pos_noise_z", "yaw_noise_deg", "size_noise", "heading_noise_deg",
@@ -130,6 +136,16 @@ SEED_STAGES: tuple[StageConfig, ...] = (
 DEFAULT_STAGES: tuple[StageConfig, ...] = SEED_STAGES
 TURN_STAGES: tuple[StageConfig, ...] = SEED_STAGES[:2] + (dataclasses.replace(SEED_STAGES[2], turn_bias_deg=36.0),)
 
+# `GENERALIST_STAGES` ("generalist"): the seed's three stages, then a fourth whose courses hold what
+# race tracks hold: sustained turns both ways (a mean turn of up to 60 deg a gate, the seed's +-40
+# deg walk on top) that reverse on half the courses (S-bends, and figure-8 crossings where the turns
+# are sharp), climbs and drops of up to 0.7 m a gate, gates 3.5-6.5 m apart and apertures of
+# 0.8-1.4 m, with the last stage's noise, wind, dynamics and speed pressure. Its courses are drawn,
+# never the built-in tracks or Track Alpha themselves: those stay the test of what it learns.
+GENERALIST_STAGES: tuple[StageConfig, ...] = SEED_STAGES + (dataclasses.replace(
+    SEED_STAGES[2], turn_bias_deg=60.0, turn_flip=0.5, spacing_noise=0.3, climb_m=0.7,
+    gate_size=1.1, size_noise=0.3),)
+
 
 # StageConfig fields the table holds in radians, as `<name>_rad`: converted on the host in float64.
 # (max_turn_deg stays in degrees: the course converts it inside jit, in float32, as it always has;
@@ -140,8 +156,9 @@ TABLE_RADIANS = ("yaw_noise_deg", "heading_noise_deg")
 # The fields a stage's difficulty ramp moves from the previous stage's values to its own (its
 # course geometry, noise and wind); the others (gate count, layout, spacing, height, aperture,
 # promotion, smoothing, reward pressure) are the stage's own from its first episode.
-RAMP_FIELDS = ("lateral_m", "max_turn_deg", "turn_bias_deg", "pos_noise_xy", "pos_noise_z", "yaw_noise_deg",
-               "size_noise", "heading_noise_deg", "start_noise_m", "wind_max_mps", "dynamics_noise")
+RAMP_FIELDS = ("lateral_m", "max_turn_deg", "turn_bias_deg", "turn_flip", "spacing_noise", "climb_m",
+               "pos_noise_xy", "pos_noise_z", "yaw_noise_deg", "size_noise", "heading_noise_deg",
+               "start_noise_m", "wind_max_mps", "dynamics_noise")
 
 
 def table_field(name: str) -> str:
@@ -202,6 +219,7 @@ STAGE_SETS: dict[str, tuple[StageConfig, ...]] = {
     "seed": SEED_STAGES,
     "stage0": SEED_STAGES[:1],  # only the first stage: quick learning checks
     "turns": TURN_STAGES,
+    "generalist": GENERALIST_STAGES,
 }
 
 

@@ -219,7 +219,7 @@ def _stage_spec(stage: StageConfig) -> dict[str, Any]:
     return spec
 
 
-_FIELDS_SINCE_1_0 = ("turn_bias_deg",)
+_FIELDS_SINCE_1_0 = ("turn_bias_deg", "turn_flip", "spacing_noise", "climb_m")
 _STAGE_DEFAULTS = {f.name: f.default for f in dataclasses.fields(StageConfig)}
 
 

@@ -555,3 +555,94 @@ def test_turn_bias_gives_sustained_turns_both_ways_and_nothing_without_it(draw):
     np.testing.assert_allclose(np.asarray(plain.pos[:3, 9]), [[29.752073, 33.99903, 1.975176],
                                                               [45.558907, 4.774687, 2.079767],
                                                               [48.260002, 2.419219, 2.093989]], atol=1e-5)
+
+
+def _self_crossings(xy: np.ndarray) -> int:
+    """How many pairs of non-adjacent segments of the polyline xy (points, 2) properly cross."""
+    def side(a, b, c):
+        return np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+    n = len(xy) - 1
+    return sum(side(xy[j], xy[j + 1], xy[k]) * side(xy[j], xy[j + 1], xy[k + 1]) < 0
+               and side(xy[k], xy[k + 1], xy[j]) * side(xy[k], xy[k + 1], xy[j + 1]) < 0
+               for j in range(n) for k in range(j + 2, n))
+
+
+def _paths(c) -> np.ndarray:
+    """Each course's flight line in xy: the start, then its 10 gates."""
+    return np.concatenate([np.asarray(c.start_pos)[:, None, :2], np.asarray(c.pos[:, :10, :2])], axis=1)
+
+
+def test_turn_flip_reverses_the_mean_turn_once_on_its_share_of_courses(draw):
+    # No jitter: each course turns by one constant angle, and on about half of them (turn_flip
+    # 0.5) by minus that angle from one gate on, a gate between the third and the ninth.
+    c = draw(_table(n_gates=10, layout="random", max_turn_deg=0.0, turn_bias_deg=60.0, turn_flip=0.5,
+                    yaw_noise_deg=0.0, pos_noise_xy=0.0, pos_noise_z=0.0), KEYS)
+    turns = np.diff(np.unwrap(np.asarray(c.yaw[:, :10]), axis=1), axis=1)  # (keys, 9): turn at gates 2..10
+    first = turns[:, :1]
+    flipped = ~np.all(np.isclose(turns, first, atol=1e-4), axis=1)
+    for row, t0 in zip(turns[flipped], first[flipped, 0]):
+        k = np.argmax(~np.isclose(row, t0, atol=1e-4))  # the first reversed turn
+        np.testing.assert_allclose(row[:k], t0, atol=1e-4)
+        np.testing.assert_allclose(row[k:], -t0, atol=1e-4)  # both ways in one course
+        assert 1 <= k <= 7
+    assert 0.25 < flipped.mean() < 0.75
+    # without a flip chance no course reverses
+    plain = draw(_table(n_gates=10, layout="random", max_turn_deg=0.0, turn_bias_deg=60.0,
+                        yaw_noise_deg=0.0, pos_noise_xy=0.0, pos_noise_z=0.0), KEYS)
+    plain_turns = np.diff(np.unwrap(np.asarray(plain.yaw[:, :10]), axis=1), axis=1)
+    np.testing.assert_allclose(plain_turns, plain_turns[:, :1] * np.ones((1, 9)), atol=1e-4)
+
+
+def test_sharp_reversing_turns_cross_the_path_and_gentle_arcs_never_do(draw):
+    quiet = dict(n_gates=10, layout="random", max_turn_deg=0.0, yaw_noise_deg=0.0, pos_noise_xy=0.0,
+                 pos_noise_z=0.0, start_noise_m=0.0)
+    # A constant turn of at most 30 deg a gate sweeps at most 285 deg over the course: an arc of a
+    # circle shorter than a full turn, which cannot cross itself.
+    arcs = draw(_table(turn_bias_deg=30.0, **quiet), KEYS)
+    assert all(_self_crossings(p) == 0 for p in _paths(arcs))
+    # Turns of up to 60 deg that reverse part-way: a loop one way, then the other (a figure-8).
+    eights = draw(_table(turn_bias_deg=60.0, turn_flip=1.0, **quiet), KEYS)
+    crossings = [_self_crossings(p) for p in _paths(eights)]
+    assert sum(n > 0 for n in crossings) >= 4
+
+
+def test_climb_walks_the_gates_altitude_within_its_band(draw):
+    height, climb = 2.5, 1.0
+    c = draw(_table(n_gates=10, layout="random", max_turn_deg=40.0, height=height, climb_m=climb,
+                    pos_noise_xy=0.0, pos_noise_z=0.0), KEYS)
+    z = np.asarray(c.pos[:, :10, 2])
+    assert z.min() >= 1.0 - 1e-5 and z.max() <= 2 * height - 1.0 + 1e-5
+    assert np.all(np.abs(np.diff(z, axis=1)) <= climb + 1e-5)
+    assert np.all(np.abs(z[:, 0] - height) <= climb + 1e-5)  # the start is at the nominal height
+    assert (np.ptp(z, axis=1) >= 2.0).any()  # a 2 m climb or drop within a course (split-S's)
+    assert (z[:, 1:] > z[:, :-1] + 0.5).any() and (z[:, 1:] < z[:, :-1] - 0.5).any()  # up and down
+    flat = draw(_table(n_gates=10, layout="random", max_turn_deg=40.0, height=height,
+                       pos_noise_xy=0.0, pos_noise_z=0.0), KEYS)
+    assert np.all(np.asarray(flat.pos[:, :10, 2]) == np.float32(height))
+
+
+def test_spacing_noise_varies_the_gaps_within_its_range(draw):
+    spacing, noise = 5.0, 0.3
+    c = draw(_table(n_gates=10, layout="random", max_turn_deg=40.0, spacing=spacing, spacing_noise=noise,
+                    pos_noise_xy=0.0, pos_noise_z=0.0), KEYS)
+    gaps = np.linalg.norm(np.diff(np.asarray(c.pos[:, :10]), axis=1), axis=-1)
+    assert gaps.min() >= spacing * (1 - noise) - 1e-4 and gaps.max() <= spacing * (1 + noise) + 1e-4
+    assert np.ptp(gaps) > spacing * noise  # spread over the range, not one length
+    # the first gate is one step from the start, along the start's heading
+    first = np.linalg.norm(np.asarray(c.pos[:, 0, :2]) - np.asarray(c.start_pos[:, :2]), axis=-1)
+    assert first.min() >= spacing * (1 - noise) - 0.2 - 1e-4  # within the start's own +-0.1 m noise
+
+
+def test_generalist_stages_end_in_a_stage_with_every_track_feature():
+    from icarus_jax.envs.stages import GENERALIST_STAGES, SEED_STAGES, STAGE_SETS
+
+    assert STAGE_SETS["generalist"] is GENERALIST_STAGES and GENERALIST_STAGES[:3] == SEED_STAGES
+    last = GENERALIST_STAGES[-1]
+    assert last.layout == "random" and last.n_gates == 10
+    assert last.turn_bias_deg > 36 and last.turn_flip > 0 and last.climb_m > 0 and last.spacing_noise > 0
+    assert last.gate_size - last.size_noise <= 0.8 + 1e-9  # slalom_tight's 0.8 m apertures are in range
+    stack_stages(GENERALIST_STAGES)  # valid
+    with pytest.raises(ValueError, match=r"^stage\.turn_flip=1\.5: must be in \[0, 1\]$"):
+        StageConfig(turn_flip=1.5).validate()
+    with pytest.raises(ValueError, match=r"^stage\.climb_m=-1\.0: must be in \[0, 5\] m$"):
+        StageConfig(climb_m=-1.0).validate()

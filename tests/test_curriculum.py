@@ -413,7 +413,7 @@ def test_stages_for_checks_the_fields_that_depend_on_the_stage_set():
     from icarus_jax.envs.stages import stages_for
     from icarus_jax.errors import ConfigError
     assert stages_for(TrainConfig()) == DEFAULT_STAGES
-    with pytest.raises(ConfigError, match=r"^stages='moon': must be one of \['default', 'seed', 'stage0', 'turns'\]$"):
+    with pytest.raises(ConfigError, match=r"^stages='moon': must be one of \['default', 'generalist', 'seed', 'stage0', 'turns'\]$"):
         stages_for(TrainConfig(stages="moon"))
     # The last default stage promotes at 0.7: demotion must stay below every stage's threshold.
     TrainConfig(demotion_threshold=0.75).validate()  # the core alone knows no stages
