@@ -1,22 +1,38 @@
 #!/usr/bin/env bash
 # One device call's worth of GPU measurements (issue 13): env vs the bare-MJX reference, the
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
-# env in the same process, start-up cold/warm, then the default command. Writes logs and JSON
-# under $OUT/r and tars them into $OUT/results.tgz. Usage (from the repo root, wheels in .whl):
+# env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
+# packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
 #   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default sweep braxfast export
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
-#   (e.g. reliability:ten:--seeds,10; HELDOUT=N episodes, 0 for none)
+#   (e.g. reliability:ten:--seeds,10; HELDOUT=N episodes, 0 for none; CADENCE=K adds the grade best/ would have had with an evaluation every K iterations); and run:NAME:FLAGS, one
+#   training command with FLAGS, timed launch to exit. Every run or sweep NAME comes back as
+#   NAME.best.tgz (its best/ policies) and NAME.logs.tgz (metrics, results, config, evaluations);
+#   the logs and tables as logs.tgz. SKIP_INSTALL=1 uses the installed packages (a CPU dry run).
 set -u
 export PYTHONUNBUFFERED=1
-export PYTHONPATH=$PWD/.site
-if [ ! -f .site/.installed.$PPID ]; then  # a second invocation from the same shell reuses it
+if [ -z "${SKIP_INSTALL:-}" ]; then export PYTHONPATH=$PWD/.site; fi
+if [ -z "${SKIP_INSTALL:-}" ] && [ ! -f .site/.installed.$PPID ]; then  # a second invocation from the same shell reuses it
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl || exit 1
   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target .site . && touch .site/.installed.$PPID || exit 1
 fi
-R=${OUT:-/tmp/out}/r; mkdir -p "$R"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$R/gpu.txt"
+# Work outside $OUT (checkpoints and event files would not fit what comes back); after every part
+# its runs and the logs are packed into $OUT, so a call cut off by its time limit keeps the parts done.
+O=${OUT:-/tmp/out}; R=${WORK:-/tmp/gpu_session}/r; mkdir -p "$R" "$O"
+pack() {
+  for d in "$R"/*/; do
+    [ -d "$d" ] || continue
+    name=$(basename "$d")
+    (cd "$R" && find "$name" -path '*/best/*' -type f) | tar czf "$O/$name.best.tgz" -C "$R" -T -
+    (cd "$R" && find "$name" -type f \( -name 'metrics.jsonl' -o -name '*.json' \) -not -path '*/best/*' \
+       -not -path '*/checkpoints/*' -not -path '*/policy/*') | tar czf "$O/$name.logs.tgz" -C "$R" -T -
+  done
+  (cd "$R" && find . -maxdepth 1 -type f) | tar czf "$O/logs.tgz" -C "$R" -T -
+}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 | tee "$R/gpu.txt"
+git log -1 --format='commit %H %cd' 2>/dev/null | tee -a "$R/gpu.txt"
 python3 -c "import jax, mujoco, sys; print(jax.__version__, mujoco.__version__, sys.version)" | tee -a "$R/gpu.txt"
 parts=${*:-env profile train brax startup default}
 t0=$(date +%s)
@@ -37,11 +53,17 @@ for part in $parts; do case $part in
   reliability:*) name=${part#reliability:}; flags=${name#*:}; name=${name%%:*}  # N seeds as one sweep
     TMO=${SWEEP_TMO:-540} run "$name" python3 -m icarus_jax.train --out "$R/$name" --no-progress ${flags//,/ }
     # then best/ of every seed on 1,000 held-out random and random_max courses, if time allows
-    timeout "${HELDOUT_TMO:-150}" python3 -m bench.reliability --analyse "$R/$name" --heldout "${HELDOUT:-1000}" \
+    timeout "${HELDOUT_TMO:-150}" python3 -m bench.reliability --analyse "$R/$name" --cadence "${CADENCE:-0}" --heldout "${HELDOUT:-1000}" \
       --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1 ||
-      python3 -m bench.reliability --analyse "$R/$name" --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1
+      python3 -m bench.reliability --analyse "$R/$name" --cadence "${CADENCE:-0}" --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1
     cat "$R/$name.reliability";;
-esac; done
-rm -rf "$R"/default_run/checkpoints "$R"/default_run/tb "$R"/*/seed_*/checkpoints "$R"/*/seed_*/tb
-tar czf "${OUT:-/tmp/out}/results.tgz" -C "$R/.." r
+  run:*) name=${part#run:}; flags=${name#*:}; name=${name%%:*}  # one command, as a user runs it
+    s0=$(python3 -c 'import time; print(time.time())')
+    TMO=${RUN_TMO:-200} run "$name" python3 -m icarus_jax.train --out "$R/$name" --no-progress ${flags//,/ }
+    python3 -c "import json,sys,time; json.dump({'wall_s': time.time() - float(sys.argv[1]), 'command': sys.argv[2]}, open(sys.argv[3], 'w'))" \
+      "$s0" "python -m icarus_jax.train ${flags//,/ }" "$R/$name/command_wall_s.json"
+    python3 -m bench.reliability --analyse "$R/$name" --cadence "${CADENCE:-0}" --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1
+    cat "$R/$name.reliability";;
+esac; pack; done
+ls -la "$O"
 echo "total $(($(date +%s) - t0)) s"

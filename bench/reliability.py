@@ -15,7 +15,10 @@ stage was first reached and at which the validation episodes (the ones that choo
 graded B, A and S, and at which the Track Alpha benchmark first graded S; promotions and demotions (and the most demotions of any one stage); the
 share of the new stage's course-start episodes ended by gate-budget expiry within 2M env steps
 after each promotion (the worst promotion; the hover trap shows as a high share); the final
-policy's and best/'s Track Alpha grades, completion and mean lap. With `--heldout N`, best/ also
+policy's and best/'s Track Alpha grades, completion and mean lap. With `--cadence K`, also the
+Track Alpha grade and lap of the policy best/ would have held had the run evaluated only every K
+iterations (and at its end), picked by the same validation rule from the run's own evaluations:
+what a sparser evaluation cadence would have shipped, without training again. With `--heldout N`, best/ also
 flies N held-out random courses and the same courses under `random_max` (one compiled evaluator
 shared by every seed): completion and crash shares. The summary line counts seeds whose best/ is
 S. `--json` writes every row and every promotion's numbers.
@@ -82,7 +85,21 @@ def promotions(records: list[dict]) -> list[dict[str, Any]]:
     return events
 
 
-def analyse_run(run: Path) -> dict[str, Any]:
+def best_at_cadence(evals: list[dict], every: int) -> dict | None:
+    """The evaluation best/ would hold had only iterations that are multiples of `every`, and the
+    last evaluation, been scored: the first smallest `selection_key`, as training picks it."""
+    from icarus_jax.eval.selection import selection_key
+    if not evals:
+        return None
+    kept = [d for d in evals if int(d.get("iteration", 0)) % every == 0] + [evals[-1]]
+    best = None
+    for d in kept:
+        if best is None or selection_key(d) < selection_key(best):
+            best = d
+    return best
+
+
+def analyse_run(run: Path, cadence: int = 0) -> dict[str, Any]:
     """One seed's row (see the module docstring)."""
     records = read_metrics(run)
     config = _read(run / "config.json") or {}
@@ -121,6 +138,11 @@ def analyse_run(run: Path) -> dict[str, Any]:
     row["best_completion"] = best["kpis"]["completion_rate"] if best else None
     row["best_lap_s"] = best["kpis"]["mean_lap_time_s"] if best else None
     row["best_at_M"] = best["env_steps"] / 1e6 if best and "env_steps" in best else None
+    row["evaluations"] = len(evals)
+    if cadence:
+        sparse = best_at_cadence(evals, cadence)
+        row[f"best_every{cadence}_grade"] = _letter(sparse["kpis"]["grade"]) if sparse else None
+        row[f"best_every{cadence}_lap_s"] = sparse["kpis"]["mean_lap_time_s"] if sparse else None
     row["events"] = events
     return row
 
@@ -172,11 +194,12 @@ def summarize(rows: list[dict]) -> dict[str, Any]:
             **heldout}
 
 
-def report(paths: list[Path], json_path: str | None, heldout: int = 0) -> list[dict]:
-    rows = [analyse_run(run) for root in paths for run in run_folders(root)]
+def report(paths: list[Path], json_path: str | None, heldout: int = 0, cadence: int = 0) -> list[dict]:
+    rows = [analyse_run(run, cadence) for root in paths for run in run_folders(root)]
     if heldout:
         add_heldout(rows, heldout)
-    print_table(rows, COLUMNS + (HELDOUT_COLUMNS if heldout else []))
+    extra = [f"best_every{cadence}_grade", f"best_every{cadence}_lap_s"] if cadence else []
+    print_table(rows, COLUMNS + ["evaluations"] + extra + (HELDOUT_COLUMNS if heldout else []))
     summary = summarize(rows)
     print(f"best/ grade S: {summary['best_S']} of {summary['seeds']} seeds; below A: {summary['best_below_A']}; "
           f"median env steps to validation S: {summary['median_val_S_M']}M; worst budget-expiry share after a "
@@ -231,9 +254,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--json", default=None)
     p.add_argument("--heldout", type=int, default=0, metavar="N",
                    help="also score every best/ on N held-out random and random_max courses (1000 is the target's)")
+    p.add_argument("--cadence", type=int, default=0, metavar="K",
+                   help="also the grade best/ would have had with an evaluation only every K iterations")
     args = p.parse_args(argv)
+    if args.cadence < 0:
+        p.error(f"--cadence must be >= 0 (0: off), got {args.cadence}")
     if args.analyse:
-        report([Path(a) for a in args.analyse], args.json, args.heldout)
+        report([Path(a) for a in args.analyse], args.json, args.heldout, args.cadence)
         return
     if not args.out:
         p.error("--out is required to train (or --analyse RUN...)")
@@ -241,7 +268,7 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
     train_seeds(out, seeds, args.sweep, flags)
-    report([out], args.json or str(out / "reliability.json"), args.heldout)
+    report([out], args.json or str(out / "reliability.json"), args.heldout, args.cadence)
 
 
 if __name__ == "__main__":

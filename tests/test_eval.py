@@ -352,6 +352,23 @@ def test_selection_ranks_validation_kpis_not_the_benchmark():
     assert selection_key({"kpis": kpis("A", 0.8, 5.0)}) == rank_key(kpis("A", 0.8, 5.0))
 
 
+def test_reliability_bench_picks_best_at_a_sparser_cadence_as_training_would():
+    # bench.reliability's counterfactual: of evaluations at iterations 50, 100, ..., 300 only
+    # multiples of 200 and the last (300) would have run every 200 iterations.
+    from bench.reliability import best_at_cadence
+
+    def doc(iteration, letter, completion, lap):
+        k = {"grade": SEED_GRADES[letter], "completion_rate": completion, "mean_lap_time_s": lap}
+        return {"iteration": iteration, "kpis": {**k, "mean_lap_time_s": lap + 1.0}, "validation": {"kpis": k}}
+    evals = [doc(50, "C", 0.3, 6.0), doc(100, "S", 1.0, 4.0), doc(150, "A", 0.9, 5.0),
+             doc(200, "B", 0.7, 5.5), doc(250, "S", 1.0, 3.9), doc(300, "B", 0.7, 5.5)]
+    assert best_at_cadence(evals, 50)["iteration"] == 250  # every one kept: the fastest S
+    assert best_at_cadence(evals, 100)["iteration"] == 100  # 100, 200, 300: the S at 100
+    assert best_at_cadence(evals, 200)["iteration"] == 200  # 200 and the last tie at B: the first
+    assert best_at_cadence(evals, 1000)["iteration"] == 300  # only the last
+    assert best_at_cadence([], 200) is None
+
+
 def test_pooled_validation_kpis_by_hand(pilot, constant_results):
     from icarus_jax.eval.selection import pooled_kpis
     floor = constant_results["floor"]  # 100 crashes
