@@ -55,6 +55,14 @@ def difficulty(state: CurriculumState, ramp_rungs: int) -> jax.Array:
     return state.rung.astype(jnp.float32) / ramp_rungs
 
 
+def start_stage_index(start_stage: int, n_stages: int) -> int:
+    """The stage `start_stage` names: an index, or negative from the last (-1: the last stage, the
+    track's with --track, whatever the stage set's length). Raises ValueError outside [-n, n)."""
+    if not -n_stages <= start_stage < n_stages:
+        raise ValueError(f"start_stage={start_stage}: must be in [{-n_stages}, {n_stages - 1}]")
+    return start_stage % n_stages
+
+
 def init_curriculum(table: StageTable, start_stage: int = 0, ramp_rungs: int = 0) -> CurriculumState:
     """A curriculum at `start_stage` (its first rung; stage 0 at its own values) with an empty
     window sized for the largest stage window."""

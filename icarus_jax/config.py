@@ -23,7 +23,7 @@ class TrainConfig:
     # environment
     num_envs: int = 8192  # races run in parallel
     action_mode: str = "ctbr"  # "ctbr" (collective thrust + body rates) or "motors"
-    stages: str = "default"  # named stage set (envs.stages)
+    stages: str = "generalist"  # named stage set (envs.stages); the CPU form trains "default"
     track: str = ""  # a built-in track name or track file: a final stage on it after the stages
     max_episode_steps: int = 1000  # control steps (50 Hz)
     # curriculum decision (each stage's threshold and window: envs.stages)
@@ -35,11 +35,11 @@ class TrainConfig:
     start_along: float = 0.5  # fraction of reset-pool starts placed before a random later gate
     ramp_rungs: int = 4  # rungs of each later stage's difficulty ramp from the previous stage (0: none)
     ramp_threshold: float = 1.0  # window success that climbs a rung below the stage's own values (or the stage's threshold, if lower)
-    start_stage: int = 0  # the curriculum stage training starts in
+    start_stage: int = 0  # the curriculum stage training starts in (negative: from the last, -1 the last)
     init: str = ""  # start from this policy's parameters (a run, policy folder, checkpoint or "pretrained")
     # PPO
     unroll_length: int = 32  # env steps per env per iteration
-    num_minibatches: int = 8  # gradient steps per epoch (each on 1/this of the iteration's samples)
+    num_minibatches: int = 32  # gradient steps per epoch (each on 1/this of the iteration's samples)
     update_epochs: int = 4  # passes over the iteration's samples
     learning_rate: float = 3e-4  # Adam
     lr_schedule: str = "constant"  # "constant" or "linear" (to 0 at total_steps)
@@ -59,7 +59,7 @@ class TrainConfig:
     iterations_per_chunk: int = 10  # train iterations per compiled call (one progress update)
     checkpoint_every_chunks: int = 10  # a checkpoint every this many chunks (and at the end or a stop)
     keep_checkpoints: int = 3  # newest checkpoints kept
-    eval_every_chunks: int = 20  # 0 disables periodic Track Alpha evaluation
+    eval_every_chunks: int = 5  # 0 disables periodic Track Alpha evaluation
     eval_episodes: int = 100  # episodes per evaluation set (benchmark and each validation set)
     devices: str = "1"  # "1" or "all": shard the env batch over local devices
 
@@ -99,7 +99,7 @@ class TrainConfig:
         need(0 <= self.start_along <= 0.9, "start_along", "in [0, 0.9]")
         need(0 <= self.ramp_rungs <= 16, "ramp_rungs", "in [0, 16] (0: no ramp)")
         need(0 < self.ramp_threshold <= 1, "ramp_threshold", "in (0, 1]")
-        need(self.start_stage >= 0, "start_stage", ">= 0 (and below the stage count)")
+        need(-64 <= self.start_stage < 64, "start_stage", "a stage index (negative counts from the last stage)")
         need(self.unroll_length >= 1, "unroll_length", ">= 1")
         need(self.num_minibatches >= 1, "num_minibatches", ">= 1")
         need(self.steps_per_iteration % self.num_minibatches == 0, "num_minibatches",
@@ -201,7 +201,10 @@ def config_hash(config: Any) -> str:
 
 PRESETS: dict[str, TrainConfig] = {
     # Thousands of parallel envs: the fast path on a GPU; on a CPU `resolve_for_backend` shrinks
-    # the batch so the same command still learns stage 0 in minutes.
+    # the batch so the same command still learns stage 0 in minutes. On the GPU it trains the
+    # `generalist` stage set with 32 minibatches and evaluates every 5 chunks (13M env steps):
+    # BENCHMARKS.md, "The GPU default": 6 of 6 seeds S against 8 of 10 with the seed's stages and 8
+    # minibatches, earlier, on wider courses and with faster laps.
     "default": TrainConfig(),
     # The seed's PPO_KWARGS exactly: 10 envs x 2048 steps, batch 64, 10 epochs, lr 3e-4,
     # gamma 0.99, lambda 0.95, clip 0.2, ent 0.01, [256, 256].
@@ -218,17 +221,17 @@ PRESETS: dict[str, TrainConfig] = {
     "smoke": TrainConfig(
         total_steps=64 * 16 * 40, num_envs=64, unroll_length=16, num_minibatches=4, update_epochs=2,
         learning_rate=1e-3, hidden=(64, 64), iterations_per_chunk=10, checkpoint_every_chunks=2,
-        eval_every_chunks=0, eval_episodes=8, max_episode_steps=400),
+        eval_every_chunks=0, eval_episodes=8, max_episode_steps=400, stages="default"),
 }
 
 # The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 16M env
-# steps (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track Alpha at 8.2-13.1M
-# steps, 12M left seed 0 at A), a periodic evaluation every 40 chunks (1.6M steps) so that best/
-# exists and can catch the first S.
+# steps (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track Alpha at 11.5-14.7M
+# steps), a periodic evaluation every 40 chunks (1.6M steps) so that best/ exists and can catch
+# the first S, and the seed's three stages: 16M steps leave no room for the generalist's fourth.
 CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=4,
                                              update_epochs=4, iterations_per_chunk=5,
                                              checkpoint_every_chunks=10, eval_every_chunks=40,
-                                             total_steps=16_000_000)
+                                             total_steps=16_000_000, stages="default")
 
 
 def resolve_for_backend(config: TrainConfig, preset: str, backend: str,

@@ -408,11 +408,31 @@ def test_stage_table_stacks_every_field_in_its_table_unit():
     assert table.at(1).max_turn_deg == 40.0 and table.n_stages == 2
 
 
+def test_a_negative_start_stage_counts_from_the_last_stage():
+    from icarus_jax.config import PRESETS
+    from icarus_jax.envs.curriculum import start_stage_index
+    from icarus_jax.errors import ConfigError
+    from icarus_jax.train.loop import validated
+    assert [start_stage_index(s, 4) for s in (-1, -4, 0, 3)] == [3, 0, 0, 3]
+    for bad in (4, -5):
+        with pytest.raises(ValueError, match=rf"^start_stage={bad}: must be in \[-4, 3\]$"):
+            start_stage_index(bad, 4)
+    # With --track the last stage is the track's: the seed's three stages, then index 3.
+    smoke = dataclasses.replace(PRESETS["smoke"], track="figure8")
+    assert validated(dataclasses.replace(smoke, start_stage=-1)).start_stage == -1
+    with pytest.raises(ConfigError, match=r"^start_stage=-5: must be in \[-4, 3\] \(the stages of stages='default' and the track's; -1 is the last\)$"):
+        validated(dataclasses.replace(smoke, start_stage=-5))
+
+
 def test_stages_for_checks_the_fields_that_depend_on_the_stage_set():
     from icarus_jax.config import TrainConfig
     from icarus_jax.envs.stages import stages_for
     from icarus_jax.errors import ConfigError
-    assert stages_for(TrainConfig()) == DEFAULT_STAGES
+    from icarus_jax.config import PRESETS, resolve_for_backend
+    from icarus_jax.envs.stages import GENERALIST_STAGES
+    # The default preset trains the generalist set on a GPU and the seed's three stages on a CPU.
+    assert stages_for(TrainConfig()) == GENERALIST_STAGES
+    assert stages_for(resolve_for_backend(PRESETS["default"], "default", "cpu", set())) == DEFAULT_STAGES
     with pytest.raises(ConfigError, match=r"^stages='moon': must be one of \['default', 'generalist', 'seed', 'stage0', 'turns'\]$"):
         stages_for(TrainConfig(stages="moon"))
     # The last default stage promotes at 0.7: demotion must stay below every stage's threshold.

@@ -106,7 +106,8 @@ def _load_reference(path: Path):
 
 def test_flights_are_real_episodes(flights):
     # Laps end and restart, gates are passed, every stage flies: the inputs are not one hover.
-    assert flights["done"].sum() >= 4
+    # Every stage-0 race (envs 0, 3, 6: three straight gates) ends within the 2.5 s and restarts.
+    assert (flights["done"].sum(axis=0)[0::3] >= 1).all(), flights["done"].sum(axis=0)
     assert flights["next_gate"].max() >= 3
     assert set(np.unique(flights["stage"])) == {0, 1, 2}
     assert flights["seen"].reshape(-1, 73).shape == (1000, 73)

@@ -230,6 +230,7 @@ def test_best_checkpoint_is_chosen_on_validation_not_on_the_benchmark(tmp_path):
     (["--start-along", "0.95"], "start_along"),
     (["--bonus-form", "shaped"], "bonus_form"),
     (["--start-stage", "3"], "start_stage"),
+    (["--start-stage", "-4"], "start_stage"),  # the CPU form's three stages: -3..2
     (["--init", "pretrained", "--hidden", "64,64"], "init"),
 ])
 def test_cli_bad_values_exit_2_naming_the_field(args, field, tmp_path):
@@ -267,7 +268,9 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     assert resolve_for_backend(PRESETS["default"], "default", "gpu", set()) == PRESETS["default"]
     assert resolve_for_backend(PRESETS["smoke"], "smoke", "cpu", set()) == PRESETS["smoke"]
     note = expected_duration("default", "cpu", set(), cpu)
-    minutes = float(note.split("about ")[1].split(" min")[0])
-    assert 5 <= minutes <= 20 and "2-core CPU" in note
+    # 16M steps at the measured 33.4-75.3 s per million: 8.9-20.1 min
+    assert note.startswith("expected: about 9-20 min on a 2-core CPU"), note
+    gpu = expected_duration("default", "gpu", set(), PRESETS["default"])
+    assert gpu.startswith("expected: about 116 s on one H200"), gpu  # 200M x 0.58 s per million
     assert expected_duration("default", "cpu", {"num_envs"}, cpu) is None  # not the measured shapes
     assert expected_duration("smoke", "cpu", set(), PRESETS["smoke"]) is None

@@ -19,13 +19,13 @@ EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last g
 
 
 # What the default preset's run took, launch to exit, on the machines it was measured on
-# (BENCHMARKS.md): seconds per million env steps, and the machine. Printed as the expected duration.
-# CPU: 2026-12-20, 16M steps in 534 s launch to exit (bench.reliability's seed 1, the slowest
-# clean run of three, quiet 2-core CPU; the same machine type ran 2.2x slower on 2026-12-17);
-# GPU: 2026-12-14, 200M steps in a 75 s loop plus 25 s warm start-up.
+# (BENCHMARKS.md): seconds per million env steps, fastest and slowest, and the machine. Printed as
+# the expected duration. CPU: 16M steps in 534 s (2026-12-20, a quiet 2-core CPU) to 1,204 s
+# (2026-12-21/22, the same machine type, slower); GPU: 2026-12-22, 200M steps in 118 s launch to
+# exit on one H200 (the generalist stages, 32 minibatches; cold cache).
 MEASURED_DEFAULT_RUN = {
-    "cpu": (33.4, "a 2-core CPU"),
-    "gpu": (0.50, "one H100"),
+    "cpu": ((33.4, 75.3), "a 2-core CPU"),
+    "gpu": ((0.58, 0.58), "one H200"),
 }
 SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "hidden", "action_mode")
 
@@ -34,9 +34,12 @@ def expected_duration(preset: str, backend: str, explicit: set[str], config: Tra
     """'about N min on MACHINE (measured)' for the default preset's shapes, else None."""
     if preset != "default" or backend not in MEASURED_DEFAULT_RUN or explicit & set(SHAPE_FIELDS):
         return None
-    s_per_m, machine = MEASURED_DEFAULT_RUN[backend]
-    minutes = s_per_m * config.total_steps / 1e6 / 60
-    shown = f"{minutes:.0f} min" if minutes >= 2 else f"{60 * minutes:.0f} s"
+    (fast, slow), machine = MEASURED_DEFAULT_RUN[backend]
+    low, high = (s_per_m * config.total_steps / 1e6 / 60 for s_per_m in (fast, slow))
+    if high < 2:
+        shown = f"{60 * low:.0f} s" if round(60 * low) == round(60 * high) else f"{60 * low:.0f}-{60 * high:.0f} s"
+    else:
+        shown = f"{low:.0f} min" if round(low) == round(high) else f"{low:.0f}-{high:.0f} min"
     return (f"expected: about {shown} on {machine}, as measured there (the progress line shows this "
             "machine's ETA)")
 

@@ -56,9 +56,9 @@ def validated(config: TrainConfig, *, new_run: bool = False) -> TrainConfig:
     stages = stages_for(config.validate())
     track = training_track(config)  # --track: the file's own checks
     n_stages = len(stages) + (track is not None)
-    field_checker(config)(config.start_stage < n_stages, "start_stage",
-                          f"in [0, {n_stages - 1}] (the stages of stages={config.stages!r}"
-                          + (" and the track's" if track is not None else "") + ")")
+    field_checker(config)(-n_stages <= config.start_stage < n_stages, "start_stage",
+                          f"in [{-n_stages}, {n_stages - 1}] (the stages of stages={config.stages!r}"
+                          + (" and the track's" if track is not None else "") + "; -1 is the last)")
     if new_run:
         initial_params(config)
     return config

@@ -24,7 +24,8 @@ from icarus_jax.config import TrainConfig
 from icarus_jax.program_cache import cached_jit, exported_jit
 from icarus_jax.errors import ConfigError
 from icarus_jax.envs.curriculum import (
-    CurriculumState, difficulty, init_curriculum, success_rate, update_curriculum, widen_windows, window_size)
+    CurriculumState, difficulty, init_curriculum, start_stage_index, success_rate, update_curriculum, widen_windows,
+    window_size)
 from icarus_jax.envs.env import RacingEnv
 from icarus_jax.envs.stages import StageTable
 from icarus_jax.envs.outcome import EpisodeOutcome
@@ -115,11 +116,13 @@ def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = Fa
     loaded = None if loaded is None else jax.tree_util.tree_map(jnp.asarray, loaded)
     table, train_env, optimizer = curriculum_table(config, env), batch_env(config, env), make_optimizer(config)
 
+    start_stage = start_stage_index(config.start_stage, table.n_stages)
+
     def fresh(key: jax.Array, loaded_params: Params | None) -> TrainState:
         key, k_net, k_env = jax.random.split(key, 3)
         params = networks_for(config, k_net)[1] if loaded_params is None else loaded_params
-        curriculum = init_curriculum(table, config.start_stage, config.ramp_rungs)
-        env_state = train_env.reset(jax.random.split(k_env, config.num_envs), stage=config.start_stage,
+        curriculum = init_curriculum(table, start_stage, config.ramp_rungs)
+        env_state = train_env.reset(jax.random.split(k_env, config.num_envs), stage=start_stage,
                                     difficulty=difficulty(curriculum, config.ramp_rungs))
         return TrainState(params=params, opt_state=optimizer.init(params), env_state=env_state,
                           curriculum=curriculum, key=key,
