@@ -225,10 +225,10 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 # The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 16M env
-# steps (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track Alpha at 11.5-14.7M
-# steps), a periodic evaluation every 40 chunks (1.6M steps) so that best/ exists and can catch
-# the first S, and the seed's three stages: 16M steps leave no room for the generalist's fourth.
-CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=4,
+# steps, 8 minibatches (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track
+# Alpha at 9.8M steps each; with 4 minibatches at 11.5-14.7M), a periodic evaluation every 40 chunks
+# (1.6M steps) so that best/ exists and can catch the first S, and the seed's three stages.
+CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=8,
                                              update_epochs=4, iterations_per_chunk=5,
                                              checkpoint_every_chunks=10, eval_every_chunks=40,
                                              total_steps=16_000_000, stages="default")
