@@ -92,11 +92,7 @@ def best_at_cadence(evals: list[dict], every: int) -> dict | None:
     if not evals:
         return None
     kept = [d for d in evals if int(d.get("iteration", 0)) % every == 0] + [evals[-1]]
-    best = None
-    for d in kept:
-        if best is None or selection_key(d) < selection_key(best):
-            best = d
-    return best
+    return min(kept, key=selection_key)  # min keeps the first of equal keys, as training does
 
 
 def analyse_run(run: Path, cadence: int = 0) -> dict[str, Any]:
