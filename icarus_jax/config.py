@@ -23,7 +23,7 @@ class TrainConfig:
     # environment
     num_envs: int = 8192  # races run in parallel
     action_mode: str = "ctbr"  # "ctbr" (collective thrust + body rates) or "motors"
-    stages: str = "generalist"  # named stage set (envs.stages); the CPU form trains "default"
+    stages: str = "generalist"  # named stage set (envs.stages)
     track: str = ""  # a built-in track name or track file: a final stage on it after the stages
     max_episode_steps: int = 1000  # control steps (50 Hz)
     # curriculum decision (each stage's threshold and window: envs.stages)
@@ -226,12 +226,14 @@ PRESETS: dict[str, TrainConfig] = {
 
 # The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 16M env
 # steps, 8 minibatches (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track
-# Alpha at 9.8M steps each; with 4 minibatches at 11.5-14.7M), a periodic evaluation every 40 chunks
-# (1.6M steps) so that best/ exists and can catch the first S, and the seed's three stages.
+# Alpha at 9.8M steps each; with 4 minibatches at 11.5-14.7M), and a periodic evaluation every 40
+# chunks (1.6M steps) so that best/ exists and can catch the first S. It trains the GPU's
+# `generalist` stages: they reach the fourth stage at about 9M steps on this CPU, and their best/
+# flew more held-out random courses than the seed's three stages did in the same 16M steps.
 CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=8,
                                              update_epochs=4, iterations_per_chunk=5,
                                              checkpoint_every_chunks=10, eval_every_chunks=40,
-                                             total_steps=16_000_000, stages="default")
+                                             total_steps=16_000_000)
 
 
 def resolve_for_backend(config: TrainConfig, preset: str, backend: str,

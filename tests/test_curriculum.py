@@ -430,9 +430,9 @@ def test_stages_for_checks_the_fields_that_depend_on_the_stage_set():
     from icarus_jax.errors import ConfigError
     from icarus_jax.config import PRESETS, resolve_for_backend
     from icarus_jax.envs.stages import GENERALIST_STAGES
-    # The default preset trains the generalist set on a GPU and the seed's three stages on a CPU.
+    # The default preset trains the generalist set on a GPU and on a CPU.
     assert stages_for(TrainConfig()) == GENERALIST_STAGES
-    assert stages_for(resolve_for_backend(PRESETS["default"], "default", "cpu", set())) == DEFAULT_STAGES
+    assert stages_for(resolve_for_backend(PRESETS["default"], "default", "cpu", set())) == GENERALIST_STAGES
     with pytest.raises(ConfigError, match=r"^stages='moon': must be one of \['default', 'generalist', 'seed', 'stage0', 'turns'\]$"):
         stages_for(TrainConfig(stages="moon"))
     # The last default stage promotes at 0.7: demotion must stay below every stage's threshold.

@@ -229,8 +229,8 @@ def test_best_checkpoint_is_chosen_on_validation_not_on_the_benchmark(tmp_path):
     (["--no-such-field", "1"], "no-such-field"),
     (["--start-along", "0.95"], "start_along"),
     (["--bonus-form", "shaped"], "bonus_form"),
-    (["--start-stage", "3"], "start_stage"),
-    (["--start-stage", "-4"], "start_stage"),  # the CPU form's three stages: -3..2
+    (["--start-stage", "4"], "start_stage"),
+    (["--start-stage", "-5"], "start_stage"),  # the default's four stages: -4..3
     (["--init", "pretrained", "--hidden", "64,64"], "init"),
 ])
 def test_cli_bad_values_exit_2_naming_the_field(args, field, tmp_path):
