@@ -41,7 +41,7 @@ class EvalResult(Mapping):
     max_steps: int
     dt_s: float
     harness_hash: str
-    timing: dict[str, float]  # compile_s (0 when already compiled), run_s
+    timing: dict[str, float]  # compile_s (0 when already compiled), run_s, steps_run (eval.rollout)
     trajectories: np.ndarray | None = None
     action_mode: str = "ctbr"
     track: dict[str, Any] | None = None  # name, hash, laps, gates per lap of a track course

@@ -24,11 +24,25 @@ from icarus_jax.eval.harness import (
 from icarus_jax.eval.kpis import EvalResult, summarize
 
 COMPILED_CACHE_SIZE = 16  # compiled evaluators kept (each holds an XLA executable)
+EARLY_EXIT_BLOCK = 50  # without recording, the rollout stops at the first block of steps after all episodes end
+
+
+def early_exit_block(max_steps: int) -> int:
+    """The steps run between checks for "every episode has ended": the largest divisor of
+    `max_steps` up to EARLY_EXIT_BLOCK, so that the rollout never runs past `max_steps`."""
+    return max(d for d in range(1, min(EARLY_EXIT_BLOCK, max_steps) + 1) if max_steps % d == 0)
 
 
 def rollout_fn(env: RacingEnv, policy_fn: PolicyFn, max_steps: int, record: bool):
-    """A pure function (params, seeds (E,)) -> raw per-episode arrays; jitted by the caller."""
-    step = jax.vmap(FreezeOnDone(env).step)  # a finished episode holds its terminal state
+    """A pure function (params, seeds (E,)) -> raw per-episode arrays; jitted by the caller.
+
+    A finished episode holds its terminal state (`FreezeOnDone`), so once every episode has ended
+    the remaining steps change nothing: without recording, the rollout runs blocks of steps in a
+    `while_loop` and stops after the block in which the last episode ended, with exactly the state a
+    `max_steps` scan would end in. A racing policy's episodes end within a few hundred of the 2000
+    steps, so an evaluation costs a fraction of the fixed-length scan. Recording keeps the scan:
+    its trajectories have `max_steps` rows."""
+    step = jax.vmap(FreezeOnDone(env).step)
 
     def rollout(params, seeds):
         keys = jax.vmap(jax.random.PRNGKey)(seeds)
@@ -39,7 +53,21 @@ def rollout_fn(env: RacingEnv, policy_fn: PolicyFn, max_steps: int, record: bool
             state = step(state, act(params, state.obs))
             return state, (state.pipeline_state.qpos[:, :7] if record else None)
 
-        final, qpos = jax.lax.scan(body, state0, None, length=max_steps)
+        if record:
+            final, qpos = jax.lax.scan(body, state0, None, length=max_steps)
+            steps_run = jnp.int32(max_steps)
+        else:
+            block = early_exit_block(max_steps)
+
+            def running(carry):
+                t, state = carry
+                return (t < max_steps) & ~jnp.all(state.done > 0)
+
+            def run_block(carry):
+                t, state = carry
+                return t + block, jax.lax.scan(body, state, None, length=block)[0]
+
+            steps_run, final = jax.lax.while_loop(running, run_block, (jnp.int32(0), state0))
         done, outcome = final.done > 0, final.info["outcome"]
         course = state0.info["race"].course
         out = {
@@ -52,6 +80,7 @@ def rollout_fn(env: RacingEnv, policy_fn: PolicyFn, max_steps: int, record: bool
             "gate_pos": course.pos, "gate_yaw": course.yaw, "gate_size": course.size,
             "n_gates": course.n_gates, "start_pos": course.start_pos, "start_yaw": course.start_yaw,
             "bounds_lo": course.bounds_lo, "bounds_hi": course.bounds_hi,
+            "steps_run": steps_run,  # control steps the rollout ran (all of them, or to the early exit)
         }
         if record:
             q0 = state0.pipeline_state.qpos[:, :7]
@@ -125,4 +154,5 @@ def evaluate(policy_fn: PolicyFn, params: Any = None, *, episodes: int = N_EPISO
     raw = jax.device_get(fn(params, seeds))
     run_s = time.perf_counter() - t0
     return summarize(raw, course=course, seed_base=seed_base, max_steps=max_steps, dt_s=env.dt,
-                     timing={"compile_s": compile_s, "run_s": run_s}, action_mode=action_mode)
+                     timing={"compile_s": compile_s, "run_s": run_s, "steps_run": int(raw["steps_run"])},
+                     action_mode=action_mode)

@@ -124,6 +124,31 @@ def test_new_gains_reuse_the_compiled_pilot(pilot):
     assert again.kpis["mean_lap_time_s"] != pilot.kpis["mean_lap_time_s"]
 
 
+def test_rollout_stops_once_every_episode_has_ended_with_the_full_scans_result(pilot, constant_results):
+    # Steps between checks: the largest divisor of max_steps up to 50, so no rollout overruns it.
+    assert [rollout.early_exit_block(n) for n in (2000, 300, 320, 7, 97, 1)] == [50, 50, 40, 7, 1, 1]
+    # The pilot fixture records trajectories, so it ran the full 300-step scan. Without recording
+    # the same episodes run in blocks of 50 steps until every one has ended: the block holding the
+    # last lap's end is the last one run, and every per-episode number is the full scan's.
+    quick = rollout.evaluate(scripted_policy, as_arrays(TRACK_ALPHA_GAINS), episodes=PILOT_EPISODES,
+                             max_steps=PILOT_STEPS)
+    assert pilot.timing["steps_run"] == PILOT_STEPS
+    assert pilot.episodes["completed"].all()  # every scripted lap ends, in about 225 steps
+    last_end = int(pilot.episodes["steps"].max())
+    assert quick.timing["steps_run"] == 50 * -(-last_end // 50) < PILOT_STEPS
+    assert quick.episodes.keys() == pilot.episodes.keys()
+    for name, value in pilot.episodes.items():
+        np.testing.assert_array_equal(quick.episodes[name], value, err_msg=name)
+    assert quick.kpis == pilot.kpis
+    # Motors off: every drone falls 2.5 m to the floor in about 0.7 s (sqrt(2 x 2.5 / 9.81) s, 36
+    # steps), inside the first 40-step block of a 320-step rollout. A hover never ends before the
+    # 300-step gate budget, so that rollout runs to its end.
+    assert constant_results["floor"].episodes["crashed"].all()
+    assert int(constant_results["floor"].episodes["steps"].max()) <= 40
+    assert constant_results["floor"].timing["steps_run"] == 40
+    assert constant_results["hover"].timing["steps_run"] == CONSTANT_STEPS
+
+
 # -- the course and its seeds -----------------------------------------------------------------------
 
 def test_every_seed_flies_exactly_track_alpha(pilot):
