@@ -128,7 +128,8 @@ SEED_STAGES: tuple[StageConfig, ...] = (
 )
 
 
-# The default stages are the seed's. `TURN_STAGES` ("turns") add sustained turns to the last
+# The "default" stage set is the seed's three stages (the smoke preset's; the default preset trains
+# "generalist", below, on a GPU and on a CPU). `TURN_STAGES` ("turns") add sustained turns to the last
 # stage: each course turns by a mean of up to 36 deg a gate (Track Alpha's turn), the seed's
 # +-40 deg on top. With the in-stage ramp and starts along the course, the seed's stages gave
 # Track Alpha S on 3 of 3 CPU seeds as the turns did, sooner and with fewer demotions, and flew

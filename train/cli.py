@@ -21,11 +21,12 @@ EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last g
 # What the default preset's run took, launch to exit, on the machines it was measured on
 # (BENCHMARKS.md): seconds per million env steps, fastest and slowest, and the machine. Printed as
 # the expected duration. CPU: 16M steps in 534 s (2026-12-20, a quiet 2-core CPU, 4 minibatches)
-# to 1,204 s (2026-12-22, the same machine type, slower; 8 minibatches took 1,116 s there);
+# to 1,257 s (2026-12-22, the same machine type, slower: a fresh clone's first run, the generalist
+# stages, an empty compilation cache);
 # GPU: 2026-12-22, 200M steps in 118 s launch to exit on one H200 (the generalist stages, 32
 # minibatches; cold cache).
 MEASURED_DEFAULT_RUN = {
-    "cpu": ((33.4, 75.3), "a 2-core CPU"),
+    "cpu": ((33.4, 78.5), "a 2-core CPU"),
     "gpu": ((0.58, 0.58), "one H200"),
 }
 SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "hidden", "action_mode")
