@@ -1,4 +1,4 @@
-"""Process setup for the command-line tools: JAX's persistent compilation cache, and a quiet MJX import.
+"""Process setup for the command-line tools: JAX's persistent compilation cache, threefry's CPU form, and a quiet MJX import.
 
 `configure()` is called by each CLI's `main()` before anything heavy is imported:
 
@@ -10,6 +10,14 @@
   a 2-core CPU: 14 s instead of 22 s). A cache directory the user gave JAX already (the
   `JAX_COMPILATION_CACHE_DIR` environment variable or `jax.config`) is left as it is.
   Switch it off with `ICARUS_JAX_NO_COMPILE_CACHE=1`.
+- **Threefry on the CPU.** JAX lowers its random-number hash (threefry2x32) for the CPU as a
+  five-trip loop, to keep programs small; XLA's CPU compiler vectorizes that loop body slowly
+  (about 1.7 s per batched random draw on a 2-core CPU, against 0.1 s for the straight-line
+  form), and the env draws at a few dozen sites. `configure()` gives the CPU JAX's own
+  straight-line form, the one every other backend compiles: the same hash, so every random
+  number is the same. (The compiled program around it changes, so XLA may round other float
+  operations differently in the last bit, as any change of a program may: docs/reproducibility.md.)
+  Where this JAX's internals differ, its default stays.
 - **MJX's import.** `from mujoco import mjx` prints "Failed to import warp: ..." and "Failed to
   import mujoco_warp: ..." when the optional Warp backend is not installed (it is not needed
   here). Exactly those lines are dropped; anything else printed during that import is passed on.
@@ -43,7 +51,21 @@ def configure(compile_cache: bool = True) -> Path | None:
 
     Call it before the first compilation. Safe to call more than once."""
     import_mjx_quietly()
+    unroll_threefry_on_cpu()
     return enable_compile_cache() if compile_cache else None
+
+
+def unroll_threefry_on_cpu() -> bool:
+    """Compile threefry2x32 for the CPU in JAX's straight-line form (see the module docstring);
+    True if it is in place. Safe to call more than once; every random value stays the same."""
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as threefry
+        rule, primitive = threefry._threefry2x32_lowering_rule, threefry.threefry2x32_p
+    except (ImportError, AttributeError):  # another JAX layout: keep its own lowering
+        return False
+    mlir.register_lowering(primitive, rule, platform="cpu")
+    return True
 
 
 def enable_compile_cache() -> Path | None:

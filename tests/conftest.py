@@ -12,11 +12,12 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from icarus_jax.runtime import MIN_COMPILE_TIME_S, default_cache_dir
+from icarus_jax.runtime import MIN_COMPILE_TIME_S, default_cache_dir, unroll_threefry_on_cpu
 
 # The commands' cache ($ICARUS_JAX_CACHE, else the user's), so the CLIs the tests start share it.
 jax.config.update("jax_compilation_cache_dir", str(default_cache_dir()))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
+unroll_threefry_on_cpu()  # as the commands compile (runtime.configure): the same numbers, faster
 
 
 @pytest.fixture(scope="session")

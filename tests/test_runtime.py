@@ -85,3 +85,33 @@ def test_only_the_warp_lines_are_dropped():
             "Failed to import mujoco_warp: No module named 'warp'\n"
             "  Failed to import warp: indented, not MJX's line\n")
     assert drop_warp_lines(text) == "something else MJX says\n  Failed to import warp: indented, not MJX's line\n"
+
+
+def test_threefry_compiles_straight_line_on_the_cpu_with_the_same_numbers():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax._src.random.threefry2x32 import _threefry2x32_lowering
+    from jax.extend.random import threefry_2x32
+
+    from icarus_jax.runtime import unroll_threefry_on_cpu
+
+    assert unroll_threefry_on_cpu() and unroll_threefry_on_cpu()  # in place, and again
+    hash_fn = jax.jit(threefry_2x32)
+    # Known-answer vectors of Threefry-2x32-20 (Salmon et al. 2011, Random123's kat_vectors).
+    for key, count, expected in [
+            ((0x00000000, 0x00000000), (0x00000000, 0x00000000), (0x6B200159, 0x99BA4EFE)),
+            ((0xFFFFFFFF, 0xFFFFFFFF), (0xFFFFFFFF, 0xFFFFFFFF), (0x1CB996FC, 0xBB002BE7)),
+            ((0x13198A2E, 0x03707344), (0x243F6A88, 0x85A308D3), (0xC4923A9C, 0x483DF7A0))]:
+        out = hash_fn(jnp.asarray(key, jnp.uint32), jnp.asarray(count, jnp.uint32))
+        assert tuple(int(v) for v in np.asarray(out)) == expected
+    # The program has no loop left, and a batch of draws equals JAX's rolled (looped) form bit
+    # for bit: the random numbers of every run are what they were before.
+    keys = jax.random.split(jax.random.PRNGKey(7), 64)
+    draw = jax.vmap(lambda k: jax.random.uniform(k, (5,)))
+    assert "while" not in jax.jit(draw).lower(keys).as_text()
+    k1, k2 = (jnp.uint32(0x1234), jnp.uint32(0xBEEF))
+    x1, x2 = jnp.arange(4096, dtype=jnp.uint32), jnp.arange(4096, 8192, dtype=jnp.uint32)
+    rolled = jax.jit(lambda *a: _threefry2x32_lowering(*a, use_rolled_loops=True))(k1, k2, x1, x2)
+    straight = jax.jit(threefry_2x32)(jnp.stack([k1, k2]), jnp.concatenate([x1, x2]))
+    np.testing.assert_array_equal(np.concatenate([np.asarray(r) for r in rolled]), np.asarray(straight))
