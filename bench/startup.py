@@ -5,9 +5,9 @@
 
 Each run is a fresh `python` process running the train CLI's own `main()`, with a few of its
 functions wrapped to print a timestamp when they return: imports done, config resolved, env
-built, state initialized (`init_train_state`, blocked on), chunk built, first chunk compiled
-(the first `chunk(ts)` call returned: traced, compiled, dispatched) and first chunk done
-(its results ready). The process stops there unless `--full`. Runs share one fresh compilation
+built, chunk built (its compile starts on a thread here, beside the initial state's), state
+initialized (the initial state ready), first chunk compiled (the first `chunk(ts)` call
+returned: compiled, dispatched) and first chunk done (its results ready). The process stops there unless `--full`. Runs share one fresh compilation
 cache directory (`ICARUS_JAX_CACHE`): "cold" starts it empty, "warm" reuses what cold left,
 "nocache" runs with `ICARUS_JAX_NO_COMPILE_CACHE=1`.
 """
@@ -26,7 +26,7 @@ from pathlib import Path
 from bench.common import print_table, write_json
 
 MARK = "@@startup "
-EVENTS = ["python up", "imports done", "config resolved", "env built", "state initialized", "chunk built",
+EVENTS = ["python up", "imports done", "config resolved", "env built", "chunk built", "state initialized",
           "first chunk compiled", "first chunk done", "exit"]
 
 # Runs inside the child: the CLI's main() with timestamps at the stage boundaries.
@@ -62,7 +62,7 @@ def after(module, name, event, block=False):
 
 after(cli, "config_from_args", "config resolved")
 after(loop, "env_for", "env built")
-after(loop, "init_train_state", "state initialized", block=True)
+after(loop, "unalias", "state initialized", block=True)  # the initial state, ready
 make_chunk = loop.make_train_chunk
 def make_train_chunk(*a, **k):
     chunk = make_chunk(*a, **k)
@@ -78,6 +78,8 @@ def make_train_chunk(*a, **k):
                 os._exit(0)
         calls[0] += 1
         return out
+    if hasattr(chunk, "compile_ahead"):
+        timed.compile_ahead = chunk.compile_ahead
     return timed
 loop.make_train_chunk = make_train_chunk
 FULL = os.environ.get("STARTUP_FULL") == "1"

@@ -30,6 +30,7 @@ import os
 import pickle
 import re
 import tempfile
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -70,8 +71,16 @@ def code_digest() -> str:
 
 
 def _avals(leaves: list) -> list:
-    return [(tuple(jax.typeof(x).shape), str(jax.typeof(x).dtype), bool(jax.typeof(x).weak_type))
-            for x in leaves]
+    """(shape, dtype, weak type) of arrays, or of the ShapeDtypeStructs standing for them."""
+    avals = [x if isinstance(x, jax.ShapeDtypeStruct) else jax.typeof(x) for x in leaves]
+    return [(tuple(a.shape), str(a.dtype), bool(a.weak_type)) for a in avals]
+
+
+def _committed_like(leaves: list) -> list:
+    """Abstract stand-ins for `leaves` as `CachedProgram` passes them: committed to device 0."""
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=bool(getattr(x, "weak_type", False)),
+                                 sharding=device) for x in leaves]
 
 
 # Static data in a tree (MJX's contact metadata) prints with its object's address, which differs
@@ -98,6 +107,10 @@ class CachedProgram:
         self._plain: Callable | None = None
         self.loaded = 0  # programs read back from disk (the tests and bench.startup read these)
         self.traced = 0
+        # Held while an entry is built and while `compile_ahead` compiles: a call waits for a
+        # compile already under way instead of starting a second one.
+        self._lock = threading.Lock()
+        self._ahead: threading.Thread | None = None
 
     def __call__(self, *args):
         if cache_dir() is None:  # no cache in use: exactly jax.jit
@@ -109,12 +122,54 @@ class CachedProgram:
         # too gives a state from the host (a resume) and one from a previous call one signature,
         # so the program compiles once. Arrays already there are not copied.
         leaves = jax.device_put(leaves, jax.devices()[0])
-        entry = self._entries.get(treedef)
-        if entry is None:
-            entry = self._entries[treedef] = self._build(treedef, leaves)
-        flat, out_treedef = entry
+        flat, out_treedef = self._entry(treedef, leaves)
         out = flat(*leaves)  # a plain jit's first call fills its out_treedef box
         return jax.tree_util.tree_unflatten(out_treedef[-1], out)
+
+    def _entry(self, treedef: Any, leaves: list) -> tuple[Callable, list]:
+        with self._lock:
+            entry = self._entries.get(treedef)
+            if entry is None:
+                entry = self._entries[treedef] = self._build(treedef, leaves)
+            return entry
+
+    def out_like(self, *args) -> Any:
+        """The results' shapes and dtypes for `args` (ShapeDtypeStructs), without compiling: the
+        program is traced (or read back from disk), not run. None while no cache is in use."""
+        if cache_dir() is None:
+            return None
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        flat, out_treedef = self._entry(treedef, _committed_like(leaves))
+        out = jax.eval_shape(flat, *_committed_like(leaves))
+        return jax.tree_util.tree_unflatten(out_treedef[-1], out)
+
+    def compile_ahead(self, *args_like) -> bool:
+        """Start tracing and compiling for arguments shaped like `args_like` (arrays or
+        ShapeDtypeStructs: only their shapes are read) on a thread, so the host can do other
+        work meanwhile; the first call with such arguments waits for it and then runs without
+        compiling. A failure here is silent: that call then compiles as it always does. False
+        (nothing started) while no cache is in use or once started."""
+        if cache_dir() is None or self._ahead is not None:
+            return False
+        leaves, treedef = jax.tree_util.tree_flatten(args_like)
+        abstract = _committed_like(leaves)
+        started = threading.Event()
+
+        def work():
+            with self._lock:
+                started.set()
+                try:
+                    entry = self._entries.get(treedef)
+                    if entry is None:
+                        entry = self._entries[treedef] = self._build(treedef, abstract)
+                    entry[0].lower(*abstract).compile()  # jit's own caches keep the executable
+                except Exception:
+                    pass
+
+        self._ahead = threading.Thread(target=work, daemon=True, name=f"icarus-compile-{self.name}")
+        self._ahead.start()
+        started.wait()  # the lock is held before any call can take it
+        return True
 
     def _cache_size(self) -> int:
         """Compiled programs, as `jax.jit(...)._cache_size()` counts them."""

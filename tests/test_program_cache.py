@@ -3,6 +3,8 @@ back instead of tracing it, gets the same results, and anything it cannot read i
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,3 +145,53 @@ def test_an_unkept_program_writes_nothing_and_is_the_same_xla_program(cache):
     (flat_a, _), = unkept._entries.values()
     (flat_b, _), = kept._entries.values()
     assert flat_a.lower(*leaves).as_text() == flat_b.lower(*leaves).as_text()
+
+
+def _backend_compiles():
+    """A counter of XLA compilations in this process from now on (JAX's own monitoring event)."""
+    import jax.monitoring
+    seen = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, secs, **_: seen.append(event) if event.endswith("backend_compile_duration") else None)
+    return seen
+
+
+def test_compile_ahead_compiles_once_for_the_first_call_and_out_like_gives_its_shapes(cache):
+    import threading
+
+    calls = []
+    compiles = _backend_compiles()
+
+    def traced(tree):
+        calls.append(threading.current_thread().name)
+        return _affine(3.0)(tree)
+
+    program = CachedProgram(traced, "toy", {"scale": 3.0}, donate=True)
+    like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ARGS)
+    shapes = program.out_like(like)  # traced here, not compiled
+    assert (shapes["y"].shape, shapes["y"].dtype, shapes["n"].dtype) == ((4,), jnp.float32, jnp.int32)
+    assert calls == ["MainThread"] and program.traced == 1
+    assert program.compile_ahead(like) and not program.compile_ahead(like)  # once only
+    # The call waits for the compile under way and reuses it: one trace, one XLA compilation.
+    out = program({"x": jnp.arange(4.0), "n": jnp.int32(2)})
+    program._ahead.join()
+    np.testing.assert_array_equal(np.asarray(out["y"]), [1.0, 4.0, 7.0, 10.0])
+    assert int(out["n"]) == 3
+    assert program.traced == 1 and len(calls) == 1
+    # A fresh program compiled ahead on its thread: traced and compiled there; its call does
+    # neither. (A scale no earlier run used: the persistent compilation cache cannot hold it.)
+    scale = 2.0 + int.from_bytes(os.urandom(2), "little") / 65536
+    fresh = CachedProgram(_affine(scale), "toy", {"scale": scale}, donate=False)
+    assert fresh.compile_ahead(ARGS)
+    fresh._ahead.join()
+    before = len(compiles)
+    assert fresh.traced == 1 and before >= 1
+    np.testing.assert_allclose(np.asarray(fresh(ARGS)["y"]), scale * np.arange(4.0) + 1.0, rtol=1e-6)
+    assert fresh.traced == 1 and len(compiles) == before
+
+
+def test_compile_ahead_without_a_cache_starts_nothing(monkeypatch, tmp_path):
+    monkeypatch.setattr(program_cache, "cache_dir", lambda: None)
+    program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    assert program.out_like(ARGS) is None and not program.compile_ahead(ARGS)
+    np.testing.assert_array_equal(np.asarray(program(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])

@@ -31,7 +31,7 @@ from icarus_jax.train.evaluator import PeriodicEvaluator
 from icarus_jax.train.policy import initial_params, save_policy
 from icarus_jax.train.hooks import Callback, chunk_metrics, close_all, eval_document, standard_callbacks
 from icarus_jax.train.step import (
-    TrainState, init_train_state, make_mesh, make_train_chunk, shard_train_state, unalias)
+    TrainState, init_program, make_mesh, make_train_chunk, shard_train_state, unalias)
 
 RESULTS_VERSION = "1.0"
 # The periodic evaluator compiles in a thread, never inside the loop: beside the training step's
@@ -246,17 +246,28 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
     checkpointers.append(checkpointer)
     config, history, changes = open_run(config, run_dir, resume, overrides, log)
     checkpointer.keep = config.keep_checkpoints
-    ts = init_train_state(fresh_state_config(config, resume), env_for(config), keep_traced=True)
+    env = env_for(config)
+    init, init_args = init_program(fresh_state_config(config, resume), env, keep_traced=True)
+    mesh = make_mesh(config.devices)
+    chunk = None
+    if not resume and mesh is None:
+        # The training chunk traces and compiles on a thread while this one compiles and runs
+        # the initial state's program: the two largest compiles of a start, side by side.
+        chunk = make_train_chunk(config, env, keep_traced=True)
+        like, ahead = init.out_like(*init_args), getattr(chunk, "compile_ahead", None)
+        if like is not None and ahead is not None:
+            ahead(like)
+    ts = unalias(init(*init_args))
     wall_offset = 0.0
     if resume:
         ts, config, wall_offset = resume_state(checkpointer, ts, config, run_dir, history, changes,
                                                overrides, log)
-    env = env_for(config)
+        env = env_for(config)
     if evaluator is None and config.eval_every_chunks > 0:
         evaluator = default_evaluator(config)
-    mesh = make_mesh(config.devices)
     ts = shard_train_state(ts, mesh)
-    chunk = make_train_chunk(config, env, mesh=mesh, template=ts, keep_traced=True)
+    if chunk is None:
+        chunk = make_train_chunk(config, env, mesh=mesh, template=ts, keep_traced=True)
     bar = (ProgressBar(total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration,
                        start_steps=int(ts.env_steps)) if show_progress else None)
     hooks, keeper = standard_callbacks(config, run_dir, checkpointer, bar)

@@ -21,7 +21,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from icarus_jax.config import TrainConfig
-from icarus_jax.program_cache import cached_jit, exported_jit
+from icarus_jax.program_cache import CachedProgram, cached_jit, exported_jit
 from icarus_jax.errors import ConfigError
 from icarus_jax.envs.curriculum import (
     CurriculumState, difficulty, init_curriculum, start_stage_index, success_rate, update_curriculum, widen_windows,
@@ -112,6 +112,13 @@ def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = Fa
     second start neither traces nor compiles it; its arrays are then committed to the device,
     as the cached chunk's are (`make_train_chunk`). Either way the program goes through
     `jax.export`, so that a kept and an unkept one compile to one cached XLA program."""
+    init, args = init_program(config, env, keep_traced)
+    return unalias(init(*args))
+
+
+def init_program(config: TrainConfig, env: RacingEnv, keep_traced: bool = False) -> tuple[CachedProgram, tuple]:
+    """`init_train_state`'s program and its arguments: `unalias(program(*args))` is the state,
+    and `program.out_like(*args)` its shapes before anything is compiled."""
     loaded = initial_params(config)
     loaded = None if loaded is None else jax.tree_util.tree_map(jnp.asarray, loaded)
     table, train_env, optimizer = curriculum_table(config, env), batch_env(config, env), make_optimizer(config)
@@ -128,9 +135,7 @@ def init_train_state(config: TrainConfig, env: RacingEnv, keep_traced: bool = Fa
                           curriculum=curriculum, key=key,
                           iteration=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.float32))
 
-    init = _program(fresh, "init", config, keep_traced)
-    ts = init(jax.random.PRNGKey(config.seed), loaded)
-    return unalias(ts)
+    return _program(fresh, "init", config, keep_traced), (jax.random.PRNGKey(config.seed), loaded)
 
 
 def init_sweep_state(config: TrainConfig, env: RacingEnv, seeds: list[int], keep_traced: bool = False) -> TrainState:
