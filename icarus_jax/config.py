@@ -224,21 +224,25 @@ PRESETS: dict[str, TrainConfig] = {
         eval_every_chunks=0, eval_episodes=8, max_episode_steps=400, stages="default"),
 }
 
-# The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 16M env
-# steps, 8 minibatches (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track
-# Alpha at 9.8M steps each; with 4 minibatches at 11.5-14.7M), and a periodic evaluation every 40
-# chunks (1.6M steps) so that best/ exists and can catch the first S. It trains the GPU's
-# `generalist` stages: they reach the fourth stage at about 9M steps on this CPU, and their best/
-# flew more held-out random courses than the seed's three stages did in the same 16M steps.
+# The CPU form of the default preset, sized to end within 20 minutes on a 2-core CPU: 8
+# minibatches (BENCHMARKS.md, learning reliability: seeds 0-2 first graded S on Track Alpha at
+# 9.8M steps each; with 4 minibatches at 11.5-14.7M), and a periodic evaluation every 40 chunks
+# (1.6M steps) so that best/ exists and can catch the first S. It trains the GPU's `generalist`
+# stages: they reach the fourth stage at about 8M steps on this CPU, and their best/ flew more
+# held-out random courses than the seed's three stages did. Its networks are (128, 128), not the
+# seed's (256, 256): on a 2-core CPU the PPO update is most of an iteration, and the narrower
+# networks train 1.9-2.2x as many env steps per second; with them, 24M steps instead of 16M (best/
+# of 16M flew 97.3-97.7% of held-out random courses, of 24M 98.7-100%) still end sooner.
 CPU_DEFAULT_OVERRIDES: dict[str, Any] = dict(num_envs=256, unroll_length=32, num_minibatches=8,
                                              update_epochs=4, iterations_per_chunk=5,
                                              checkpoint_every_chunks=10, eval_every_chunks=40,
-                                             total_steps=16_000_000)
+                                             total_steps=24_000_000, hidden=(128, 128))
 
 
 def resolve_for_backend(config: TrainConfig, preset: str, backend: str,
                         explicit: set[str]) -> TrainConfig:
-    """The default preset on a CPU gets CPU-sized batches, except fields the user set."""
+    """The default preset on a CPU gets CPU-sized batches and networks, except fields the user
+    set (a run started from a policy gets that policy's network: `train.cli.config_from_args`)."""
     if preset != "default" or backend != "cpu":
         return config
     return dataclasses.replace(config, **{k: v for k, v in CPU_DEFAULT_OVERRIDES.items() if k not in explicit})

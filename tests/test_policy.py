@@ -78,3 +78,29 @@ def test_init_loads_exactly_the_given_parameters_and_refuses_another_network(tmp
     # The shipped policy by name.
     shipped = initial_params(dataclasses.replace(PRESETS["default"], init="pretrained"))
     assert shipped.policy["params"]["Dense_0"]["kernel"].shape == (OBS_SIZE, 256)
+
+
+def test_a_run_started_from_a_policy_takes_its_network_unless_the_user_sets_one(tmp_path):
+    from icarus_jax.errors import ConfigError
+    from icarus_jax.train.cli import build_parser, config_from_args
+    from icarus_jax.train.policy import init_hidden
+
+    _, params = networks_for(TINY, jax.random.PRNGKey(2))
+    save_policy(tmp_path / "src" / "policy", params, TINY)
+    src = str(tmp_path / "src")
+    assert init_hidden(src) == (8, 5) and init_hidden("pretrained") == (256, 256)
+
+    def config(*flags):
+        return config_from_args(build_parser().parse_args(list(flags)), "cpu")
+
+    # The CPU form of the default preset has its own widths; a policy's own win over them.
+    assert config().hidden == (128, 128)
+    assert config("--init", src).hidden == (8, 5)
+    assert config("--init", "pretrained").hidden == (256, 256)
+    assert config("--preset", "smoke", "--init", src).hidden == (8, 5)
+    # A width the user sets is theirs: it must match the policy's, or the command is refused.
+    assert config("--init", src, "--hidden", "8,5").hidden == (8, 5)
+    with pytest.raises(ConfigError, match=r"that policy has hidden=\(8, 5\), this run hidden=\(8, 6\)"):
+        config("--init", src, "--hidden", "8,6")
+    with pytest.raises(ConfigError, match=r"^init='.*nowhere': .*no such file or directory"):
+        config("--init", str(tmp_path / "nowhere"))

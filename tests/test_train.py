@@ -259,7 +259,7 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     from icarus_jax.train.cli import expected_duration
 
     cpu = resolve_for_backend(PRESETS["default"], "default", "cpu", set())
-    assert (cpu.num_envs, cpu.total_steps) == (256, 16_000_000)
+    assert (cpu.num_envs, cpu.total_steps, cpu.hidden) == (256, 24_000_000, (128, 128))
     assert 0 < cpu.eval_every_chunks * cpu.iterations_per_chunk * cpu.steps_per_iteration < cpu.total_steps
     # fields the user set are kept; the GPU and other presets are untouched
     mine = resolve_for_backend(dataclasses.replace(PRESETS["default"], total_steps=123), "default", "cpu",
@@ -268,8 +268,8 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     assert resolve_for_backend(PRESETS["default"], "default", "gpu", set()) == PRESETS["default"]
     assert resolve_for_backend(PRESETS["smoke"], "smoke", "cpu", set()) == PRESETS["smoke"]
     note = expected_duration("default", "cpu", set(), cpu)
-    # 16M steps at the measured 33.4-78.5 s per million: 8.9-20.9 min
-    assert note.startswith("expected: about 9-21 min on a 2-core CPU"), note
+    # 24M steps at the measured 34.5-47.0 s per million: 13.8-18.8 min
+    assert note.startswith("expected: about 14-19 min on a 2-core CPU"), note
     gpu = expected_duration("default", "gpu", set(), PRESETS["default"])
     assert gpu.startswith("expected: about 116 s on one H200"), gpu  # 200M x 0.58 s per million
     assert expected_duration("default", "cpu", {"num_envs"}, cpu) is None  # not the measured shapes

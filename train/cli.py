@@ -20,13 +20,12 @@ EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last g
 
 # What the default preset's run took, launch to exit, on the machines it was measured on
 # (BENCHMARKS.md): seconds per million env steps, fastest and slowest, and the machine. Printed as
-# the expected duration. CPU: 16M steps in 534 s (2026-12-20, a quiet 2-core CPU, 4 minibatches)
-# to 1,257 s (2026-12-22, the same machine type, slower: a fresh clone's first run, the generalist
-# stages, an empty compilation cache);
+# the expected duration. CPU (its (128, 128) networks, 2026-12-22, a 2-core CPU): 16M steps in
+# 552 s on a quiet machine to 752 s beside other work;
 # GPU: 2026-12-22, 200M steps in 118 s launch to exit on one H200 (the generalist stages, 32
 # minibatches; cold cache).
 MEASURED_DEFAULT_RUN = {
-    "cpu": ((33.4, 78.5), "a 2-core CPU"),
+    "cpu": ((34.5, 47.0), "a 2-core CPU"),
     "gpu": ((0.58, 0.58), "one H200"),
 }
 SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "hidden", "action_mode")
@@ -109,6 +108,9 @@ def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
     overrides = field_flags(args)
     config = dataclasses.replace(PRESETS[preset], **overrides)
     config = resolve_for_backend(config, preset, backend, set(overrides))
+    if config.init and "hidden" not in overrides:
+        from icarus_jax.train.policy import init_hidden  # the source's network, whatever the preset's
+        config = dataclasses.replace(config, hidden=init_hidden(config.init) or config.hidden)
     from icarus_jax.train.loop import validated  # after runtime.configure(): it imports the env
     return validated(config, new_run=True)
 

@@ -170,12 +170,7 @@ def initial_params(config: TrainConfig) -> Params | None:
     if not config.init:
         return None
     from icarus_jax.errors import ConfigError
-    path = pretrained_path() if config.init == "pretrained" else Path(config.init)
-    try:
-        _, params, meta = load_policy(path)
-    except CheckpointError as err:
-        raise ConfigError(f"init={config.init!r}: {err}") from None
-    source = meta.get("config", {})
+    params, source = _init_source(config.init)
     for name in ("hidden", "action_mode"):
         theirs, ours = source.get(name), getattr(config, name)
         theirs = tuple(theirs) if isinstance(theirs, list) else theirs
@@ -183,6 +178,24 @@ def initial_params(config: TrainConfig) -> Params | None:
             raise ConfigError(f"init={config.init!r}: that policy has {name}={theirs!r}, this run "
                               f"{name}={ours!r}; pass --{name.replace('_', '-')} {_flag(theirs)} or another policy")
     return params
+
+
+def init_hidden(init: str) -> tuple[int, ...] | None:
+    """The network widths of the policy `init` names (as `initial_params` reads it; None if it
+    records none): a run that starts from a policy and sets no `hidden` of its own gets these."""
+    hidden = _init_source(init)[1].get("hidden")
+    return tuple(hidden) if isinstance(hidden, (list, tuple)) else None
+
+
+def _init_source(init: str) -> tuple[Params, dict]:
+    """(parameters, training config as saved) of the policy `init` names; ConfigError if unreadable."""
+    from icarus_jax.errors import ConfigError
+    path = pretrained_path() if init == "pretrained" else Path(init)
+    try:
+        _, params, meta = load_policy(path)
+    except CheckpointError as err:
+        raise ConfigError(f"init={init!r}: {err}") from None
+    return params, meta.get("config", {})
 
 
 def _flag(value) -> str:
