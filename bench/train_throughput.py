@@ -2,6 +2,9 @@
 GAE, PPO epochs) against env count, with compile time.
 
     python -m bench.train_throughput --envs 1024 4096 16384 --unroll 32 --json out.json
+
+Programs compile as the commands compile them (threefry's straight-line CPU form,
+`icarus_jax.runtime`); `--threefry looped` keeps JAX's own lowering, for comparison.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import jax
 
 from bench.common import device_info, peak_memory_bytes, print_table, time_call, write_json
 from icarus_jax.config import PRESETS
+from icarus_jax.runtime import unroll_threefry_on_cpu
 from icarus_jax.train.loop import env_for
 from icarus_jax.train.step import init_train_state, make_train_chunk
 
@@ -52,8 +56,13 @@ def main() -> None:
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--chunk", type=int, default=2, help="iterations per compiled call")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threefry", choices=("straight", "looped"), default="straight",
+                   help="the CPU's threefry lowering: the commands' straight-line form "
+                        "(icarus_jax.runtime), or JAX's own looped one")
     p.add_argument("--json", default=None)
     args = p.parse_args()
+    if args.threefry == "straight":
+        unroll_threefry_on_cpu()
     info = device_info()
     rows = [measure(n, args) for n in args.envs]
     print(f"training throughput on {info['device']} ({info['backend']}), jax {info['jax']}")

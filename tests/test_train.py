@@ -268,8 +268,8 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     assert resolve_for_backend(PRESETS["default"], "default", "gpu", set()) == PRESETS["default"]
     assert resolve_for_backend(PRESETS["smoke"], "smoke", "cpu", set()) == PRESETS["smoke"]
     note = expected_duration("default", "cpu", set(), cpu)
-    # 24M steps at the measured 34.5-47.0 s per million: 13.8-18.8 min
-    assert note.startswith("expected: about 14-19 min on a 2-core CPU"), note
+    # 24M steps at the measured 29.1-47.0 s per million: 11.6-18.8 min
+    assert note.startswith("expected: about 12-19 min on a 2-core CPU"), note
     gpu = expected_duration("default", "gpu", set(), PRESETS["default"])
     assert gpu.startswith("expected: about 116 s on one H200"), gpu  # 200M x 0.58 s per million
     assert expected_duration("default", "cpu", {"num_envs"}, cpu) is None  # not the measured shapes
