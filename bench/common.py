@@ -11,11 +11,24 @@ from typing import Any, Callable
 
 import jax
 
-from icarus_jax.runtime import import_mjx_quietly
+from icarus_jax.runtime import import_mjx_quietly, unroll_threefry_on_cpu
 
 # Benchmarks are scripts: drop MJX's "Failed to import warp" lines before anything imports it.
 # (No persistent compilation cache here: compile times are part of what they report.)
 import_mjx_quietly()
+
+
+def add_threefry_flag(parser) -> None:
+    """`--threefry`: the CPU's threefry lowering, as the commands compile it or as JAX does."""
+    parser.add_argument("--threefry", choices=("straight", "looped"), default="straight",
+                        help="threefry on the CPU: the commands' straight-line form "
+                             "(icarus_jax.runtime), or JAX's own looped one")
+
+
+def apply_threefry(args) -> None:
+    """Compile threefry as `args.threefry` says (before anything compiles)."""
+    if args.threefry == "straight":
+        unroll_threefry_on_cpu()
 
 
 def device_info() -> dict[str, Any]:

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
-from bench.common import device_info, peak_memory_bytes, print_table, write_json
+from bench.common import add_threefry_flag, apply_threefry, device_info, peak_memory_bytes, print_table, write_json
 from mujoco import mjx
 
 from icarus_jax.config import TrainConfig
@@ -196,8 +196,10 @@ def main() -> None:
                    help="wall time, or this process's CPU time (steadier on a shared CPU)")
     p.add_argument("--reference", action="store_true",
                    help="also time the bare-mjx.step reference quad and Drone.control_step alone; print ratios")
+    add_threefry_flag(p)
     p.add_argument("--json", default=None)
     args = p.parse_args()
+    apply_threefry(args)
     info = device_info()
     rows, ratios = [], []
     for b in args.batch:

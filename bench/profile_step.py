@@ -39,7 +39,7 @@ import statistics
 import time
 from typing import Any, Callable
 
-from bench.common import device_info, print_table, write_json
+from bench.common import add_threefry_flag, apply_threefry, device_info, print_table, write_json
 
 
 def _args() -> argparse.Namespace:
@@ -57,8 +57,11 @@ def _args() -> argparse.Namespace:
     p.add_argument("--env-step", action="store_true", help="also time the whole env.step (one more env compile)")
     p.add_argument("--trace", metavar="DIR", help="write a jax.profiler trace of one fused chunk (TensorBoard)")
     p.add_argument("--xla-dump", metavar="DIR", help="dump the fused chunk's HLO (XLA_FLAGS=--xla_dump_to)")
+    add_threefry_flag(p)
     p.add_argument("--json", default=None)
-    return p.parse_args()
+    args = p.parse_args()
+    apply_threefry(args)
+    return args
 
 
 CLOCK: Callable[[], float] = time.perf_counter

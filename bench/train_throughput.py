@@ -15,9 +15,8 @@ import time
 
 import jax
 
-from bench.common import device_info, peak_memory_bytes, print_table, time_call, write_json
+from bench.common import add_threefry_flag, apply_threefry, device_info, peak_memory_bytes, print_table, time_call, write_json
 from icarus_jax.config import PRESETS
-from icarus_jax.runtime import unroll_threefry_on_cpu
 from icarus_jax.train.loop import env_for
 from icarus_jax.train.step import init_train_state, make_train_chunk
 
@@ -56,13 +55,10 @@ def main() -> None:
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--chunk", type=int, default=2, help="iterations per compiled call")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--threefry", choices=("straight", "looped"), default="straight",
-                   help="the CPU's threefry lowering: the commands' straight-line form "
-                        "(icarus_jax.runtime), or JAX's own looped one")
+    add_threefry_flag(p)
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    if args.threefry == "straight":
-        unroll_threefry_on_cpu()
+    apply_threefry(args)
     info = device_info()
     rows = [measure(n, args) for n in args.envs]
     print(f"training throughput on {info['device']} ({info['backend']}), jax {info['jax']}")

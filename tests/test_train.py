@@ -273,4 +273,6 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     gpu = expected_duration("default", "gpu", set(), PRESETS["default"])
     assert gpu.startswith("expected: about 116 s on one H200"), gpu  # 200M x 0.58 s per million
     assert expected_duration("default", "cpu", {"num_envs"}, cpu) is None  # not the measured shapes
+    # nor when a shape came from a policy (--init pretrained on a CPU trains (256, 256) networks)
+    assert expected_duration("default", "cpu", set(), dataclasses.replace(cpu, hidden=(256, 256))) is None
     assert expected_duration("smoke", "cpu", set(), PRESETS["smoke"]) is None

@@ -32,8 +32,12 @@ SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs",
 
 
 def expected_duration(preset: str, backend: str, explicit: set[str], config: TrainConfig) -> str | None:
-    """'about N min on MACHINE (measured)' for the default preset's shapes, else None."""
+    """'about N min on MACHINE (measured)' for the default preset's shapes, else None (also when a
+    shape came from elsewhere: `--init` gives the run its policy's network widths)."""
     if preset != "default" or backend not in MEASURED_DEFAULT_RUN or explicit & set(SHAPE_FIELDS):
+        return None
+    measured = resolve_for_backend(PRESETS["default"], "default", backend, set())
+    if any(getattr(config, f) != getattr(measured, f) for f in SHAPE_FIELDS):
         return None
     (fast, slow), machine = MEASURED_DEFAULT_RUN[backend]
     low, high = (s_per_m * config.total_steps / 1e6 / 60 for s_per_m in (fast, slow))
