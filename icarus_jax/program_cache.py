@@ -109,7 +109,7 @@ class CachedProgram:
         self.traced = 0
         # Held while an entry is built and while `compile_ahead` compiles: a call waits for a
         # compile already under way instead of starting a second one.
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._ahead: threading.Thread | None = None
 
     def __call__(self, *args):
@@ -139,9 +139,9 @@ class CachedProgram:
         if cache_dir() is None:
             return None
         leaves, treedef = jax.tree_util.tree_flatten(args)
-        flat, out_treedef = self._entry(treedef, _committed_like(leaves))
-        out = jax.eval_shape(flat, *_committed_like(leaves))
-        return jax.tree_util.tree_unflatten(out_treedef[-1], out)
+        abstract = _committed_like(leaves)
+        flat, out_treedef = self._entry(treedef, abstract)
+        return jax.tree_util.tree_unflatten(out_treedef[-1], jax.eval_shape(flat, *abstract))
 
     def compile_ahead(self, *args_like) -> bool:
         """Start tracing and compiling for arguments shaped like `args_like` (arrays or
@@ -158,11 +158,8 @@ class CachedProgram:
         def work():
             with self._lock:
                 started.set()
-                try:
-                    entry = self._entries.get(treedef)
-                    if entry is None:
-                        entry = self._entries[treedef] = self._build(treedef, abstract)
-                    entry[0].lower(*abstract).compile()  # jit's own caches keep the executable
+                try:  # jit's own caches keep the executable for the first call
+                    self._entry(treedef, abstract)[0].lower(*abstract).compile()
                 except Exception:
                     pass
 

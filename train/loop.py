@@ -254,9 +254,9 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
         # The training chunk traces and compiles on a thread while this one compiles and runs
         # the initial state's program: the two largest compiles of a start, side by side.
         chunk = make_train_chunk(config, env, keep_traced=True)
-        like, ahead = init.out_like(*init_args), getattr(chunk, "compile_ahead", None)
-        if like is not None and ahead is not None:
-            ahead(like)
+        like = init.out_like(*init_args)
+        if like is not None:
+            chunk.compile_ahead(like)
     ts = unalias(init(*init_args))
     wall_offset = 0.0
     if resume:
