@@ -8,7 +8,8 @@
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
 #   (e.g. reliability:ten:--seeds,10; HELDOUT=N episodes, 0 for none; CADENCE=K adds the grade best/ would have had with an evaluation every K iterations); and run:NAME:FLAGS, one
-#   training command with FLAGS, timed launch to exit. Every run or sweep NAME comes back as
+#   training command with FLAGS, timed launch to exit; and trainx:NAME:XLAFLAGS, the default preset's
+#   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process). Every run or sweep NAME comes back as
 #   NAME.best.tgz (its best/ policies) and NAME.logs.tgz (metrics, results, config, evaluations);
 #   the logs and tables as logs.tgz. SKIP_INSTALL=1 uses the installed packages (a CPU dry run).
 set -u
@@ -40,7 +41,9 @@ run() { local name=$1; shift; echo "=== $name $(($(date +%s) - t0)) s"; timeout 
 for part in $parts; do case $part in
   env) TMO=150 run env python3 -m bench.env_throughput --batch 8192 65536 --steps 50 --repeats 5 --policy --reference --json "$R/env.json";;
   profile) TMO=120 run profile python3 -m bench.profile_step --envs 8192 --env-step --json "$R/profile.json";;
-  train) TMO=120 run train python3 -m bench.train_throughput --envs 8192 32768 --chunk 2 --repeats 3 --json "$R/train.json";;
+  train) TMO=120 run train python3 -m bench.train_throughput --envs 8192 32768 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train.json";;
+  trainx:*) name=${part#trainx:}; flags=${name#*:}; name=${name%%:*}  # the default preset's throughput with XLA_FLAGS=FLAGS
+    XLA_FLAGS="$flags" TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train_$name.json";;
   brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;
   startup) TMO=150 run startup python3 -m bench.startup --preset default --runs cold warm --json "$R/startup.json";;
   default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;

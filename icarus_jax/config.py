@@ -18,7 +18,7 @@ from icarus_jax.errors import ConfigError, field_checker
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     # run
-    total_steps: int = 200_000_000  # env steps over all envs
+    total_steps: int = 400_000_000  # env steps over all envs
     seed: int = 0  # draws the initial parameters, the env batch and every course, wind and action sample
     # environment
     num_envs: int = 8192  # races run in parallel
@@ -204,7 +204,9 @@ PRESETS: dict[str, TrainConfig] = {
     # the batch so the same command still learns stage 0 in minutes. On the GPU it trains the
     # `generalist` stage set with 32 minibatches and evaluates every 5 chunks (13M env steps):
     # BENCHMARKS.md, "The GPU default": 6 of 6 seeds S against 8 of 10 with the seed's stages and 8
-    # minibatches, earlier, on wider courses and with faster laps.
+    # minibatches, earlier, on wider courses and with faster laps. It trains 400M env steps: laps
+    # keep shortening long after the first S (seeds 0-2 on one H100: 3.98-4.16 s at 209M, 3.49-3.70
+    # s for best/ at 400M, every evaluation S from 104M on; BENCHMARKS.md, "Racing pressure").
     "default": TrainConfig(),
     # The seed's PPO_KWARGS exactly: 10 envs x 2048 steps, batch 64, 10 epochs, lr 3e-4,
     # gamma 0.99, lambda 0.95, clip 0.2, ent 0.01, [256, 256].

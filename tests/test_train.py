@@ -271,7 +271,7 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     # 24M steps at the measured 29.1-47.0 s per million: 11.6-18.8 min
     assert note.startswith("expected: about 12-19 min on a 2-core CPU"), note
     gpu = expected_duration("default", "gpu", set(), PRESETS["default"])
-    assert gpu.startswith("expected: about 116 s on one H200"), gpu  # 200M x 0.58 s per million
+    assert gpu.startswith("expected: about 3 min on one H100"), gpu  # 400M x 0.385 s per million: 154 s
     assert expected_duration("default", "cpu", {"num_envs"}, cpu) is None  # not the measured shapes
     # nor when a shape came from a policy (--init pretrained on a CPU trains (256, 256) networks)
     assert expected_duration("default", "cpu", set(), dataclasses.replace(cpu, hidden=(256, 256))) is None

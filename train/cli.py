@@ -22,11 +22,11 @@ EXIT_DISK = 4  # a save failed (disk full, read-only, no permission); the last g
 # (BENCHMARKS.md): seconds per million env steps, fastest and slowest, and the machine. Printed as
 # the expected duration. CPU (its (128, 128) networks, 2026-12-22, a 2-core CPU): 24M steps in
 # 698-796 s as a new user runs it (29.1-33.2 s per million) and 16M in 752 s beside other work;
-# GPU: 2026-12-22, 200M steps in 118 s launch to exit on one H200 (the generalist stages, 32
-# minibatches; cold cache).
+# GPU: 2026-12-22, 400M steps in 154 s launch to exit on one H100 (the generalist stages, 32
+# minibatches, an evaluation every 5 chunks; a fresh machine's empty cache).
 MEASURED_DEFAULT_RUN = {
     "cpu": ((29.1, 47.0), "a 2-core CPU"),
-    "gpu": ((0.58, 0.58), "one H200"),
+    "gpu": ((0.385, 0.385), "one H100"),
 }
 SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "hidden", "action_mode")
 
