@@ -80,6 +80,17 @@ class TrainConfig:
     def num_iterations(self) -> int:
         return max(1, -(-self.total_steps // self.steps_per_iteration))
 
+    @property
+    def num_chunks(self) -> int:
+        """Compiled chunks the run trains: whole chunks (one compiled shape), so the last one may
+        go past `total_steps` (`env_steps_run`)."""
+        return -(-self.num_iterations // self.iterations_per_chunk)
+
+    @property
+    def env_steps_run(self) -> int:
+        """Env steps the run trains: `num_chunks` whole chunks of `iterations_per_chunk` iterations."""
+        return self.num_chunks * self.iterations_per_chunk * self.steps_per_iteration
+
     def validate(self) -> "TrainConfig":
         """Raise ConfigError naming the first bad field and its allowed range (the fields that
         depend on the stage set: `envs.stages.stages_for`)."""

@@ -209,8 +209,10 @@ def test_best_checkpoint_is_chosen_on_validation_not_on_the_benchmark(tmp_path):
         {"kpis": _kpis("C", 0.3, 7.0), "validation": {"kpis": _kpis("S", 0.95, 4.0), "sets": ["second"]}},
         {"kpis": _kpis("S", 1.0, 3.5), "validation": {"kpis": _kpis("B", 0.5, 4.0), "sets": ["third"]}},
     ])
-    cfg = dataclasses.replace(TINY_CFG, total_steps=6 * TINY_CFG.steps_per_iteration)
+    # 5 iterations and a step asked: 6 iterations, three whole chunks of 2, run
+    cfg = dataclasses.replace(TINY_CFG, total_steps=5 * TINY_CFG.steps_per_iteration + 1)
     results = train(cfg, tmp_path / "run", show_progress=False, evaluator=lambda params: next(docs))
+    assert results["env_steps"] == cfg.env_steps_run == 6 * 16 * 8 > cfg.total_steps
     best = json.loads((tmp_path / "run" / "best" / "eval.json").read_text())
     assert best["validation"]["sets"] == ["second"] and best["iteration"] == 4
     assert best["kpis"] == _kpis("C", 0.3, 7.0)  # its benchmark result, recorded beside it
@@ -252,6 +254,19 @@ def test_cli_help_names_each_fields_default_once():
         flag = "--" + f.name.replace("_", "-")
         shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else str(f.default)
         assert text.count(f"{flag} V (default: {shown})") == 1, flag
+
+
+def test_the_run_length_line_says_what_whole_chunks_train():
+    from icarus_jax.train.cli import run_length
+    smoke = PRESETS["smoke"]  # 40,960 = 40 iterations of 64 x 16, four chunks of 10: exact
+    assert run_length(smoke) == "64 envs x 16 steps, 40 iterations, 40,960 env steps"
+    # 8,192 steps of 256 x 32 is one iteration; a chunk is 5: 5 x 8,192 = 40,960 steps train
+    short = dataclasses.replace(smoke, num_envs=256, unroll_length=32, iterations_per_chunk=5, total_steps=8192)
+    assert (short.num_chunks, short.env_steps_run) == (1, 40_960)
+    assert run_length(short) == ("256 envs x 32 steps, 5 iterations, 40,960 env steps "
+                                 "(total_steps 8,192 rounded up to whole chunks of 5 iterations)")
+    # the GPU default: 400M / 262,144 = 1,525.9 -> 1,526 iterations -> 153 chunks of 10
+    assert PRESETS["default"].env_steps_run == 1530 * 8192 * 32 == 401_080_320
 
 
 def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():

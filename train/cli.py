@@ -31,6 +31,18 @@ MEASURED_DEFAULT_RUN = {
 SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "hidden", "action_mode")
 
 
+def run_length(config: TrainConfig) -> str:
+    """The run's shape and length as it will train: whole chunks, so say so when the last one goes
+    past `total_steps` (a run shorter than one chunk trains the whole chunk)."""
+    iterations = config.num_chunks * config.iterations_per_chunk
+    line = (f"{config.num_envs} envs x {config.unroll_length} steps, {iterations} iterations, "
+            f"{config.env_steps_run:,} env steps")
+    if config.env_steps_run != config.total_steps:
+        line += (f" (total_steps {config.total_steps:,} rounded up to whole chunks of "
+                 f"{config.iterations_per_chunk} iterations)")
+    return line
+
+
 def expected_duration(preset: str, backend: str, explicit: set[str], config: TrainConfig) -> str | None:
     """'about N min on MACHINE (measured)' for the default preset's shapes, else None (also when a
     shape came from elsewhere: `--init` gives the run its policy's network widths)."""
@@ -40,7 +52,7 @@ def expected_duration(preset: str, backend: str, explicit: set[str], config: Tra
     if any(getattr(config, f) != getattr(measured, f) for f in SHAPE_FIELDS):
         return None
     (fast, slow), machine = MEASURED_DEFAULT_RUN[backend]
-    low, high = (s_per_m * config.total_steps / 1e6 / 60 for s_per_m in (fast, slow))
+    low, high = (s_per_m * config.env_steps_run / 1e6 / 60 for s_per_m in (fast, slow))
     if high < 2:
         shown = f"{60 * low:.0f} s" if round(60 * low) == round(60 * high) else f"{60 * low:.0f}-{60 * high:.0f} s"
     else:
@@ -153,9 +165,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"icarus_jax: {'resuming ' + str(run_dir) if args.resume else 'run ' + str(run_dir)} on "
               f"{backend} ({jax.device_count()} device(s))", flush=True)
         if config is not None:
-            print(f"  {config.num_envs} envs x {config.unroll_length} steps, {config.num_iterations} "
-                  f"iterations, {config.total_steps:,} env steps"
-                  + (f" per seed, {n_seeds} seeds" if n_seeds else ""), flush=True)
+            print(f"  {run_length(config)}" + (f" per seed, {n_seeds} seeds" if n_seeds else ""), flush=True)
             note = expected_duration(args.preset or "default", backend, set(field_flags(args)), config)
             if note and not n_seeds:
                 print(f"  {note}", flush=True)

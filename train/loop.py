@@ -210,10 +210,6 @@ def resume_state(checkpointer: TrainCheckpointer, ts: TrainState, config: TrainC
     return ts, config, float(kept[-1].get("wall_s", 0.0)) if kept else 0.0
 
 
-def total_chunks(config: TrainConfig) -> int:
-    return -(-config.num_iterations // config.iterations_per_chunk)  # whole chunks: one compiled shape
-
-
 # -- one run ------------------------------------------------------------------------------------
 def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False, overrides: dict | None = None,
           show_progress: bool = True, evaluator: Callable[[Any], dict] | None = None,
@@ -268,7 +264,7 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
     ts = shard_train_state(ts, mesh)
     if chunk is None:
         chunk = make_train_chunk(config, env, mesh=mesh, template=ts, keep_traced=True)
-    bar = (ProgressBar(total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration,
+    bar = (ProgressBar(config.env_steps_run,
                        start_steps=int(ts.env_steps)) if show_progress else None)
     hooks, keeper = standard_callbacks(config, run_dir, checkpointer, bar)
     hooks += list(callbacks or [])
@@ -303,7 +299,7 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
     (in a sweep, run k is seed k of the state's leading axis). Returns the state and what the
     results need (wall time, compile time, stop signal)."""
     chunk_len = config.iterations_per_chunk
-    n_chunks = total_chunks(config)
+    n_chunks = config.num_chunks
     t_start = time.monotonic()
     compile_s, stopped_by = None, None
     chunks_done = int(np.min(np.asarray(ts.iteration))) // chunk_len

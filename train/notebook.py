@@ -67,9 +67,9 @@ def train_live(config, run_dir: str | os.PathLike, *, refresh_s: float = 5.0) ->
     Interrupting the kernel stops training cleanly: the loop finishes its chunk, saves a
     checkpoint and the final policy, and returns results with status "interrupted".
     """
-    from icarus_jax.train.loop import total_chunks, train
+    from icarus_jax.train.loop import train
 
-    total = total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration
+    total = config.env_steps_run
     live = LiveCurves(total, refresh_s)
     results = train(config, Path(run_dir), show_progress=False, callbacks=[live])
     live.redraw()

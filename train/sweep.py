@@ -26,7 +26,7 @@ from icarus_jax.runfiles import read_json, write_json
 from icarus_jax.train.hooks import Callback, close_all, standard_callbacks
 from icarus_jax.train.loop import (
     RunError, default_evaluator, env_for, finish_run, fresh_state_config, guarded, open_run, resume_state,
-    run_chunks, total_chunks, validated)
+    run_chunks, validated)
 from icarus_jax.train.step import init_sweep_state, make_train_chunk, stack_states, unalias
 
 SWEEP_FILE = "sweep.json"
@@ -126,7 +126,7 @@ def _sweep_locked(config, run_dir, cleanup, checkpointers, n_seeds, resume, over
     if evaluator is None and config.eval_every_chunks > 0:
         evaluator = default_evaluator(config, n_seeds=len(seeds))
     chunk = make_train_chunk(config, env, sweep=True, keep_traced=True)
-    total = total_chunks(config) * config.iterations_per_chunk * config.steps_per_iteration
+    total = config.env_steps_run
     start_iteration = int(np.min(np.asarray(ts.iteration)))
     bar = SweepProgressBar(total, seeds, start_steps=start_iteration * config.steps_per_iteration) \
         if show_progress else None
