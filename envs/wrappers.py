@@ -93,10 +93,18 @@ class AutoResetWrapper(Wrapper):
               speed_progress: jax.Array | float = 0.0, difficulty: jax.Array | float = 1.0) -> State:
         """`rng` (B, 2): one fresh episode per env of `stage` from the course start, and a pool
         drawn for it."""
-        state = jax.vmap(lambda k: self.env.state_from_start(
-            self.env.start(k, stage, speed_progress, 0, difficulty), speed_progress))(rng)
-        key = jax.random.fold_in(rng[0], _POOL_STREAM)
-        pool = self._draw(key, stage, speed_progress, difficulty)
+        n = rng.shape[0]
+        stage = jnp.asarray(stage, jnp.int32)
+        difficulty = jnp.asarray(difficulty, jnp.float32)
+        *drawn, key = self._pool_inputs(jax.random.fold_in(rng[0], _POOL_STREAM), stage, difficulty)
+        # The envs' own starts and the pool's are one batch of `start` (one compiled copy of the
+        # course generator, not two): the first n are the envs', at the course start.
+        ours = (rng, jnp.full((n,), stage), jnp.zeros((n,), jnp.int32), jnp.full((n,), difficulty))
+        starts = self._starts(*(jnp.concatenate([a, b]) for a, b in zip(ours, drawn)), speed_progress)
+        state = jax.vmap(lambda st: self.env.state_from_start(st, speed_progress))(
+            jax.tree_util.tree_map(lambda x: x[:n], starts))
+        pool = ResetPool(starts=jax.tree_util.tree_map(lambda x: x[n:], starts), stage=stage,
+                         difficulty=difficulty, used=jnp.zeros((), jnp.int32), key=key)
         info = {**state.info, "final_obs": state.obs, POOL_KEY: pool}
         return state.replace(info=info)
 
@@ -130,6 +138,16 @@ class AutoResetWrapper(Wrapper):
     def _draw(self, key: jax.Array, stage, speed_progress, difficulty=1.0) -> ResetPool:
         stage = jnp.asarray(stage, jnp.int32)
         difficulty = jnp.asarray(difficulty, jnp.float32)
+        *drawn, key = self._pool_inputs(key, stage, difficulty)
+        return ResetPool(starts=self._starts(*drawn, speed_progress), stage=stage, difficulty=difficulty,
+                         used=jnp.zeros((), jnp.int32), key=key)
+
+    def _starts(self, keys, stages, start_gates, difficulties, speed_progress) -> EpisodeStart:
+        return jax.vmap(lambda k, s, g, d: self.env.start(k, s, speed_progress, g, d))(
+            keys, stages, start_gates, difficulties)
+
+    def _pool_inputs(self, key: jax.Array, stage: jax.Array, difficulty: jax.Array):
+        """Each pool entry's key, stage, start gate and difficulty, and the next refresh's key."""
         key, k_draw = jax.random.split(key)
         keys = jax.random.split(k_draw, self.pool_size)
         stages = jnp.full((self.pool_size,), stage)
@@ -149,10 +167,7 @@ class AutoResetWrapper(Wrapper):
             # uniform over gates 1 .. n-1 (none on a one-gate course)
             later = 1 + jnp.floor(jax.random.uniform(k_gate, (self.pool_size,)) * (n_gates - 1)).astype(jnp.int32)
             start_gates = jnp.where(along & (n_gates > 1), jnp.minimum(later, n_gates - 1), 0)
-        starts = jax.vmap(lambda k, s, g, d: self.env.start(k, s, speed_progress, g, d))(
-            keys, stages, start_gates, difficulties)
-        return ResetPool(starts=starts, stage=stage, difficulty=difficulty,
-                         used=jnp.zeros((), jnp.int32), key=key)
+        return keys, stages, start_gates, difficulties, key
 
 
 def pool_reuse(state: State) -> tuple[jax.Array, jax.Array]:

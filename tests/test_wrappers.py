@@ -60,3 +60,38 @@ def test_default_pool_covers_an_iteration_of_128_step_episodes():
         assert size >= num_envs // 4 and size * 128 >= num_envs * unroll, (num_envs, unroll, size)
     assert default_pool_size(8192, 32) == 2048  # the GPU default's measured pool, unchanged
     assert default_pool_size(10, 2048) == 160  # the seed preset: 20480 steps / 128
+
+
+def test_reset_draws_each_envs_start_and_the_pool_as_separate_draws_would(env):
+    # One batched `start` serves the envs and the pool at once; every leaf must be what the two
+    # separate draws give: each env's own start from the course start, and the pool a refresh
+    # would draw from the reset's pool key (with stage mixing and starts along the course on).
+    # Integers (keys, stages, gate counts) exactly; floats to rounding, since separately compiled
+    # programs may fuse the same arithmetic differently (another draw would differ by metres).
+    from icarus_jax.envs.wrappers import _POOL_STREAM, POOL_KEY, AutoResetWrapper
+
+    wrapped = AutoResetWrapper(env, pool_size=6, stage_mix=0.5, start_along=0.5)
+    keys = jax.random.split(jax.random.PRNGKey(11), 4)
+    stage, progress, difficulty = 2, 0.25, 0.75
+    state = jax.jit(lambda k: wrapped.reset(k, stage, progress, difficulty))(keys)
+
+    own = jax.jit(jax.vmap(lambda k: env.state_from_start(env.start(k, stage, progress, 0, difficulty), progress)))(keys)
+    pool = jax.jit(lambda k: wrapped._draw(k, stage, progress, difficulty))(jax.random.fold_in(keys[0], _POOL_STREAM))
+    info = dict(state.info)
+    got_pool = info.pop(POOL_KEY)
+    for a, b in zip(jax.tree_util.tree_leaves(got_pool), jax.tree_util.tree_leaves(pool)):
+        _same(a, b)
+    assert set(info) == set(own.info) | {"final_obs"}
+    _same(info.pop("final_obs"), own.obs)
+    for a, b in zip(jax.tree_util.tree_leaves(state.replace(info=info)), jax.tree_util.tree_leaves(own)):
+        _same(a, b)
+    assert int(got_pool.stage) == stage and int(got_pool.used) == 0
+
+
+def _same(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape and a.dtype == b.dtype
+    if np.issubdtype(a.dtype, np.floating):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    else:
+        np.testing.assert_array_equal(a, b)
