@@ -64,6 +64,11 @@ def default_pool_size(num_envs: int, steps_per_refresh: int) -> int:
     return max(1, num_envs // POOL_MIN_FRACTION, -(-num_envs * steps_per_refresh // POOL_EPISODE_STEPS))
 
 
+def _fresh_pool(starts: EpisodeStart, stage: jax.Array, difficulty: jax.Array, key: jax.Array) -> ResetPool:
+    """A pool of `starts` just drawn for `stage` at `difficulty`: none used yet."""
+    return ResetPool(starts=starts, stage=stage, difficulty=difficulty, used=jnp.zeros((), jnp.int32), key=key)
+
+
 def _where(done: jax.Array, a, b):
     """Leaf by leaf `a` where `done` (a leading-axis mask), else `b`."""
     def pick(x, y):
@@ -103,8 +108,7 @@ class AutoResetWrapper(Wrapper):
         starts = self._starts(*(jnp.concatenate([a, b]) for a, b in zip(ours, drawn)), speed_progress)
         state = jax.vmap(lambda st: self.env.state_from_start(st, speed_progress))(
             jax.tree_util.tree_map(lambda x: x[:n], starts))
-        pool = ResetPool(starts=jax.tree_util.tree_map(lambda x: x[n:], starts), stage=stage,
-                         difficulty=difficulty, used=jnp.zeros((), jnp.int32), key=key)
+        pool = _fresh_pool(jax.tree_util.tree_map(lambda x: x[n:], starts), stage, difficulty, key)
         info = {**state.info, "final_obs": state.obs, POOL_KEY: pool}
         return state.replace(info=info)
 
@@ -139,8 +143,7 @@ class AutoResetWrapper(Wrapper):
         stage = jnp.asarray(stage, jnp.int32)
         difficulty = jnp.asarray(difficulty, jnp.float32)
         *drawn, key = self._pool_inputs(key, stage, difficulty)
-        return ResetPool(starts=self._starts(*drawn, speed_progress), stage=stage, difficulty=difficulty,
-                         used=jnp.zeros((), jnp.int32), key=key)
+        return _fresh_pool(self._starts(*drawn, speed_progress), stage, difficulty, key)
 
     def _starts(self, keys, stages, start_gates, difficulties, speed_progress) -> EpisodeStart:
         return jax.vmap(lambda k, s, g, d: self.env.start(k, s, speed_progress, g, d))(
