@@ -16,7 +16,7 @@ from icarus_jax.config import PRESETS, TrainConfig
 from icarus_jax.envs import StageConfig, make_env
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
-from icarus_jax.train.networks import squashed_log_prob
+from icarus_jax.train.networks import LOG_STD_MAX, LOG_STD_MIN, Params, project_log_std, squashed_log_prob
 from icarus_jax.train.step import init_sweep_state, init_train_state, make_train_chunk
 
 
@@ -94,6 +94,26 @@ def test_ppo_loss_hand_computed():
     assert float(parts["loss/clip_frac"]) == pytest.approx(1.0)
 
 
+def test_the_log_std_is_held_inside_its_bounds_where_it_has_a_gradient():
+    # One sample at the mean (u = 0 = mean) with advantage 1, ratio 1, no entropy bonus: its
+    # log-prob is -log_std - ln(2 pi)/2, so d(policy loss)/d(log_std) = +1 (a smaller std makes it
+    # likelier) inside the bounds, half of that exactly at the cap (the clip's tie), and 0 past it:
+    # a parameter past the cap would stay there, so every update projects it back.
+    def loss(log_std, raw):
+        params = _Params()
+        params.log_std = log_std
+        behaviour = -min(raw, LOG_STD_MAX) - 0.5 * math.log(2 * math.pi)  # ratio 1 at log_std = raw
+        batch = Batch(obs=jnp.zeros((1, 3)), u=jnp.zeros((1, 1)), log_prob=jnp.array([behaviour]),
+                      advantage=jnp.ones((1,)), target=jnp.zeros((1,)))
+        return ppo_loss(params, _ConstantNets(), batch, clip_eps=0.2, vf_coef=0.0, ent_coef=0.0,
+                        normalize_advantage=False)[0]
+
+    for raw, grad in ((-0.5, 1.0), (LOG_STD_MAX, 0.5), (0.4, 0.0)):
+        assert float(jax.grad(loss)(jnp.array([raw]), raw)[0]) == pytest.approx(grad, abs=1e-6)
+    out = project_log_std(Params(policy={}, value={}, log_std=jnp.array([0.4, -0.2, -7.0])))
+    np.testing.assert_array_equal(np.asarray(out.log_std), np.array([LOG_STD_MAX, -0.2, LOG_STD_MIN], np.float32))
+
+
 def test_squashed_log_prob_matches_numerical_density():
     # a = tanh(u), u ~ N(m, s): P(a < A) = Phi((atanh A - m) / s); differentiate numerically.
     m, s = 0.3, 0.7
@@ -129,6 +149,18 @@ def test_same_seed_same_parameters(tiny_chunk):
     c, _ = chunk(init_train_state(dataclasses.replace(TINY, seed=1), env))
     assert any(not np.array_equal(np.asarray(x), np.asarray(y))
                for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(c.params)))
+
+
+def test_training_keeps_the_log_std_parameter_inside_its_bounds(tiny_chunk):
+    # A policy loaded with its log-std past the bounds (the 400M-step GPU default ended at
+    # +0.0008, past the cap of 0): the first update brings the parameter back inside.
+    env, chunk = tiny_chunk
+    ts = init_train_state(TINY, env)
+    ts = ts.replace(params=ts.params.replace(log_std=jnp.array([0.5, 0.001, -0.3, -6.0])))
+    ts, _ = chunk(ts)
+    log_std = np.asarray(ts.params.log_std)
+    assert np.all(log_std <= LOG_STD_MAX) and np.all(log_std >= LOG_STD_MIN), log_std
+    assert log_std[2] != -0.3  # an inside value is trained, not held
 
 
 def test_compiles_once_across_iterations_promotions_and_demotions(tiny_chunk):

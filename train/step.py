@@ -33,7 +33,7 @@ from icarus_jax.envs.tracks import track_file_digest
 from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size, pool_reuse
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
-from icarus_jax.train.networks import Networks, Params, bounded_log_std, sample_action
+from icarus_jax.train.networks import Networks, Params, bounded_log_std, project_log_std, sample_action
 from icarus_jax.train.policy import initial_params, modules_for, networks_for
 
 
@@ -208,7 +208,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
                                         vf_coef=config.vf_coef, ent_coef=config.ent_coef,
                                         normalize_advantage=config.normalize_advantage)
             updates, opt_state = optimizer.update(grads, opt_state, params)
-            params = optax.apply_updates(params, updates)
+            params = project_log_std(optax.apply_updates(params, updates))
             parts["grad_norm"] = _global_norm(grads)
             return (params, opt_state), parts
 
