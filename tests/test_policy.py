@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +17,7 @@ from icarus_jax.config import PRESETS, config_hash
 from icarus_jax.envs.env import ACTION_SIZE
 from icarus_jax.envs.observation import OBS_SIZE
 from icarus_jax.train.networks import DeterministicPolicy
-from icarus_jax.train.policy import POLICY_META, load_policy, networks_for, save_policy
+from icarus_jax.train.policy import POLICY_META, load_policy, networks_for, params_like, save_policy
 
 TINY = dataclasses.replace(PRESETS["smoke"], hidden=(8, 5), init_log_std=-1.0)
 
@@ -46,6 +47,27 @@ def test_saved_policy_loads_back_equal_and_flies_as_the_squashed_mean(tmp_path):
     np.testing.assert_allclose(policy_fn(loaded, obs), np.tanh(nets.mean(params, obs)), atol=1e-7)
     # The policy's config hashes as the config itself: a run and an evaluation of it agree.
     assert config_hash(meta["config"]) == config_hash(TINY) and len(config_hash(TINY)) == 12
+
+
+def test_a_policy_is_read_without_computing_or_compiling_anything(tmp_path, caplog):
+    # Widths no other test uses: nothing of these networks is compiled in this process yet, so an
+    # eager initialization of a template would show here as compiles (it cost a fine-tune's start
+    # about 2.7 s on the CPU, three times over: --init is read by the CLI, the check and the state).
+    config = dataclasses.replace(TINY, hidden=(7, 3))
+    template = params_like(config)
+    assert [leaf.shape for leaf in jax.tree_util.tree_leaves(template.policy["params"]["Dense_0"])] == [(7,), (OBS_SIZE, 7)]
+    assert template.log_std.shape == (ACTION_SIZE,) and template.log_std.dtype == np.float32
+    assert not any(isinstance(leaf, jax.Array) for leaf in jax.tree_util.tree_leaves(template))
+    # Values written by hand into that structure, so that saving compiles nothing either.
+    params = jax.tree_util.tree_map(
+        lambda s: (np.arange(np.prod(s.shape)) / 7.0 - 1.0).astype(s.dtype).reshape(s.shape), template)
+    save_policy(tmp_path / "policy", params, config)
+    with jax.log_compiles(), caplog.at_level(logging.DEBUG, logger="jax"):
+        _, loaded, _ = load_policy(tmp_path)
+    assert not [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(loaded)):
+        np.testing.assert_array_equal(a, b)
+    assert float(loaded.value["params"]["Dense_0"]["kernel"][0, 1]) == np.float32(1 / 7.0 - 1.0)
 
 
 def test_a_policy_whose_parameters_do_not_match_its_config_is_refused(tmp_path):

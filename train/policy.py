@@ -35,6 +35,12 @@ def networks_for(config: TrainConfig, key: jax.Array | None = None) -> tuple[Net
     return make_networks(OBS_SIZE, ACTION_SIZE, config.hidden, key, config.init_log_std)
 
 
+def params_like(config: TrainConfig) -> Params:
+    """The shapes and dtypes of the config's parameters, none computed: the template saved ones
+    are read into (an eager initialization would compile a dozen small programs first)."""
+    return jax.eval_shape(lambda: networks_for(config)[1])
+
+
 def modules_for(config: TrainConfig) -> Networks:
     """The config's networks without parameters (what a compiled step or evaluator applies)."""
     return make_modules(ACTION_SIZE, config.hidden)
@@ -100,7 +106,7 @@ def _load_checkpoint_policy(run_dir: Path, step: int | None) -> tuple[Determinis
         raise CheckpointError(str(err)) from None
     except (ValueError, TypeError) as err:  # ConfigError is a ValueError
         raise CheckpointError(f"{path}: not a valid run config ({err})") from None
-    nets, template = networks_for(config)
+    nets, template = modules_for(config), params_like(config)
     checkpointer = TrainCheckpointer(run_dir)
     try:
         step, params = checkpointer.restore_part(template, ".params", step)
@@ -146,7 +152,7 @@ def load_policy(path: str | os.PathLike) -> tuple[DeterministicPolicy, Params, d
     if expected is not None and file_digest(params_path)[1] != expected:
         raise CheckpointError(f"{params_path}: does not match the checksum in {POLICY_META} "
                               "(truncated, corrupted, or its save was interrupted)")
-    nets, template = networks_for(config)
+    nets, template = modules_for(config), params_like(config)
     try:
         params = serialization.from_bytes(template, params_path.read_bytes())
     except Exception as err:  # msgpack raises several types for truncated data
