@@ -3,7 +3,7 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
 # packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup default sweep braxfast export
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
@@ -46,6 +46,7 @@ for part in $parts; do case $part in
     XLA_FLAGS="$flags" TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train_$name.json";;
   brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;
   startup) TMO=150 run startup python3 -m bench.startup --preset default --runs cold warm --json "$R/startup.json";;
+  compile) TMO=200 run compile python3 -m bench.compile_parts --json "$R/compile_parts.json";;
   default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;
   sweep) TMO=330 run sweep python3 -m icarus_jax.train --seeds 5 --out "$R/sweep" --no-progress;;
   export) TMO=200 run export python3 -m pytest -q -p no:cacheprovider tests/test_export.py;;
