@@ -87,9 +87,14 @@ class TrainConfig:
         return -(-self.num_iterations // self.iterations_per_chunk)
 
     @property
+    def iterations_run(self) -> int:
+        """Iterations the run trains: `num_chunks` whole chunks of `iterations_per_chunk`."""
+        return self.num_chunks * self.iterations_per_chunk
+
+    @property
     def env_steps_run(self) -> int:
-        """Env steps the run trains: `num_chunks` whole chunks of `iterations_per_chunk` iterations."""
-        return self.num_chunks * self.iterations_per_chunk * self.steps_per_iteration
+        """Env steps the run trains: `iterations_run` iterations."""
+        return self.iterations_run * self.steps_per_iteration
 
     def validate(self) -> "TrainConfig":
         """Raise ConfigError naming the first bad field and its allowed range (the fields that

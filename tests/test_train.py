@@ -294,7 +294,7 @@ def test_the_run_length_line_says_what_whole_chunks_train():
     assert run_length(smoke) == "64 envs x 16 steps, 40 iterations, 40,960 env steps"
     # 8,192 steps of 256 x 32 is one iteration; a chunk is 5: 5 x 8,192 = 40,960 steps train
     short = dataclasses.replace(smoke, num_envs=256, unroll_length=32, iterations_per_chunk=5, total_steps=8192)
-    assert (short.num_chunks, short.env_steps_run) == (1, 40_960)
+    assert (short.num_chunks, short.iterations_run, short.env_steps_run) == (1, 5, 40_960)
     assert run_length(short) == ("256 envs x 32 steps, 5 iterations, 40,960 env steps "
                                  "(total_steps 8,192 rounded up to whole chunks of 5 iterations)")
     # the GPU default: 400M / 262,144 = 1,525.9 -> 1,526 iterations -> 153 chunks of 10

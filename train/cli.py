@@ -34,8 +34,7 @@ SHAPE_FIELDS = ("num_envs", "unroll_length", "num_minibatches", "update_epochs",
 def run_length(config: TrainConfig) -> str:
     """The run's shape and length as it will train: whole chunks, so say so when the last one goes
     past `total_steps` (a run shorter than one chunk trains the whole chunk)."""
-    iterations = config.num_chunks * config.iterations_per_chunk
-    line = (f"{config.num_envs} envs x {config.unroll_length} steps, {iterations} iterations, "
+    line = (f"{config.num_envs} envs x {config.unroll_length} steps, {config.iterations_run} iterations, "
             f"{config.env_steps_run:,} env steps")
     if config.env_steps_run != config.total_steps:
         line += (f" (total_steps {config.total_steps:,} rounded up to whole chunks of "

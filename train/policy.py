@@ -37,7 +37,7 @@ def networks_for(config: TrainConfig, key: jax.Array | None = None) -> tuple[Net
 
 def params_like(config: TrainConfig) -> Params:
     """The shapes and dtypes of the config's parameters, none computed: the template saved ones
-    are read into (an eager initialization would compile a dozen small programs first)."""
+    are read into (an eager initialization would compile about 30 small programs first)."""
     return jax.eval_shape(lambda: networks_for(config)[1])
 
 
