@@ -66,7 +66,7 @@ def compile_here(args) -> list[dict]:
     from icarus_jax.config import PRESETS, resolve_for_backend
     from icarus_jax.envs.curriculum import difficulty
     from icarus_jax.train.loop import env_for
-    from icarus_jax.train.step import batch_env, init_train_state, make_train_step
+    from icarus_jax.train.step import batch_env, init_train_state, make_train_step, scan_iterations
 
     backend = jax.default_backend()
     config = resolve_for_backend(PRESETS[args.preset], args.preset, backend, set()).validate()
@@ -78,16 +78,13 @@ def compile_here(args) -> list[dict]:
     def refresh(env_state, cur):
         return train_env.refresh(env_state, cur.stage, cur.speed_progress, difficulty(cur, config.ramp_rungs))
 
-    def chunk(t):
-        return jax.lax.scan(lambda c, _: step(c), t, None, length=config.iterations_per_chunk)
-
     actions = jax.ShapeDtypeStruct((config.num_envs, env.action_size), jnp.float32)
     programs = {
         "refresh": (refresh, (ts.env_state, ts.curriculum)),
         "env_step": (train_env.step, (ts.env_state, actions)),
         "iteration": (step, (ts,)),
         "iteration_no_metrics": (lambda t: step(t)[0], (ts,)),
-        "chunk": (chunk, (ts,)),
+        "chunk": (scan_iterations(step, config.iterations_per_chunk), (ts,)),
     }
     rows = []
     for name in args.parts:

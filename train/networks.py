@@ -32,7 +32,7 @@ def project_log_std(params: "Params") -> "Params":
     past the cap could never lower the std again: the 400M-step GPU default ended with every std
     pinned there (parameter +0.0008), whatever the entropy coefficient of a later fine-tune. Held
     inside, the parameter keeps a gradient (half of it exactly at a bound)."""
-    return params.replace(log_std=jnp.clip(params.log_std, LOG_STD_MIN, LOG_STD_MAX))
+    return params.replace(log_std=bounded_log_std(params))
 
 
 class MLP(nn.Module):

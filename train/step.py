@@ -349,6 +349,14 @@ def shard_train_state(ts: TrainState, mesh: Mesh | None) -> TrainState:
     return jax.device_put(ts, state_shardings(ts, mesh))
 
 
+def scan_iterations(train_step: Callable[[TrainState], tuple[TrainState, dict]],
+                    n: int) -> Callable[[TrainState], tuple[TrainState, dict]]:
+    """`n` iterations of `train_step` as one lax.scan, metrics stacked: what a chunk compiles."""
+    def chunk(ts: TrainState) -> tuple[TrainState, dict]:
+        return jax.lax.scan(lambda c, _: train_step(c), ts, None, length=n)
+    return chunk
+
+
 def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None = None,
                      mesh: Mesh | None = None, template: TrainState | None = None,
                      sweep: bool = False, keep_traced: bool = False):
@@ -362,11 +370,8 @@ def make_train_chunk(config: TrainConfig, env: RacingEnv, iterations: int | None
     the compilation cache, and a later start of the same run reads it back (`program_cache`);
     without it the chunk still goes through `jax.export` (one XLA program for both forms).
     """
-    train_step = make_train_step(config, env)
     n = iterations or config.iterations_per_chunk
-
-    def chunk(ts: TrainState) -> tuple[TrainState, dict]:
-        return jax.lax.scan(lambda c, _: train_step(c), ts, None, length=n)
+    chunk = scan_iterations(make_train_step(config, env), n)
 
     if sweep:
         if mesh is not None:
