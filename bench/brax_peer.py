@@ -171,7 +171,9 @@ def run_icarus(config: TrainConfig, env, chunks: int, per_chunk: int, args) -> d
     init_s = time.perf_counter() - t_launch
     chunk = make_train_chunk(config, env, iterations=per_chunk)
     t0 = time.perf_counter()
-    compiled = chunk.lower(ts).compile()
+    # The chunk's own function, compiled ahead of time so that compiling is timed apart from
+    # training (the train CLI's program object compiles on its first call).
+    compiled = jax.jit(chunk.fn, donate_argnums=0).lower(ts).compile()
     compile_s = time.perf_counter() - t0
 
     points, curve = [], []

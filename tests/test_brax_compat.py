@@ -68,3 +68,20 @@ def test_brax_ppo_trains_the_env_for_a_few_iterations(env, monkeypatch):
     action, _ = policy(obs, jax.random.PRNGKey(1))
     assert action.shape == (1, env.action_size)
     assert np.all(np.abs(np.asarray(action)) <= 1.0)
+
+
+@pytest.mark.timeout(300)
+def test_the_peer_benchmark_trains_icarus_for_the_steps_it_plans(capsys):
+    """`bench/brax_peer.py`'s icarus side, at a tiny size: the chunk the train CLI builds,
+    compiled apart from its timed parts, trains exactly the planned env steps."""
+    from bench import brax_peer
+
+    report = brax_peer.main(["--trainers", "icarus", "--num-envs", "8", "--unroll", "8", "--steps", "128",
+                             "--chunks", "2", "--minibatches", "2", "--epochs", "1", "--hidden", "16"])
+    result = report["results"]["icarus"]
+    # 128 env steps of 8 envs x 8 steps: 2 iterations, one per timed part.
+    assert (report["chunks"], report["iterations_per_part"]) == (2, 1)
+    assert result["parts"] == 2 and result["env_steps"] == 128.0
+    assert [p["env_steps"] for p in result["curve"]] == [64.0, 128.0]
+    assert result["compile_s"] > 0 and result["steady_env_steps_per_s"] > 0
+    assert "icarus" in capsys.readouterr().out
