@@ -47,6 +47,22 @@ def _count(event, **_):
     totals[event.rsplit("/", 1)[-1]] += 1
 jax.monitoring.register_event_duration_secs_listener(_duration)
 jax.monitoring.register_event_listener(_count)
+if os.environ.get("STARTUP_PROGRAMS") == "1":
+    # JAX's compile log: when each program finished tracing or compiling, and how long it took.
+    import logging, re
+    done = re.compile(r"Finished (tracing|XLA compilation) (?:of )?(\S+) (?:for jit )?in ([0-9.]+) sec")
+    class Programs(logging.Handler):
+        def emit(self, record):
+            m = done.search(record.getMessage())
+            if m and float(m.group(3)) >= 0.1:
+                print("@@program " + json.dumps({"t": time.time(), "what": m.group(1), "name": m.group(2),
+                                                  "s": float(m.group(3))}), flush=True)
+    jax.config.update("jax_log_compiles", True)
+    for name in ("jax._src.interpreters.pxla", "jax._src.dispatch", "jax._src.pjit"):
+        logger = logging.getLogger(name)
+        logger.addHandler(Programs())
+        logger.setLevel(logging.DEBUG)
+        logger.propagate = False
 from icarus_jax.train import cli, loop
 mark("imports done")
 
@@ -89,10 +105,11 @@ sys.exit(code)
 '''
 
 
-def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool) -> dict:
+def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool, programs: bool = False) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("ICARUS_JAX_NO_COMPILE_CACHE", "JAX_COMPILATION_CACHE_DIR")}
     env["ICARUS_JAX_CACHE"] = str(cache_dir)
     env["STARTUP_FULL"] = "1" if full else "0"
+    env["STARTUP_PROGRAMS"] = "1" if programs else "0"
     if label == "nocache":
         env["ICARUS_JAX_NO_COMPILE_CACHE"] = "1"
     out_dir = tempfile.mkdtemp(prefix=f"startup-{label}-")
@@ -102,7 +119,11 @@ def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool) -> di
     end = time.time()
     times = {"launch": launch}
     jax_totals: dict[str, dict] = {}
+    program_log = []
     for line in proc.stdout.splitlines():
+        if line.startswith("@@program "):
+            ev = json.loads(line[len("@@program "):])
+            program_log.append({**ev, "t": ev["t"] - launch})
         if line.startswith(MARK):
             ev = json.loads(line[len(MARK):])
             times[ev["event"]] = ev["t"]
@@ -112,7 +133,7 @@ def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool) -> di
         raise SystemExit(f"{label} run failed (exit {proc.returncode})")
     times.setdefault("exit", end)
     return {"label": label, "since_launch_s": {k: v - launch for k, v in times.items() if k != "launch"},
-            "jax": jax_totals, "wall_s": end - launch, "cache_files": sum(1 for _ in cache_dir.rglob("*") if _.is_file())}
+            "jax": jax_totals, "programs": program_log, "wall_s": end - launch, "cache_files": sum(1 for _ in cache_dir.rglob("*") if _.is_file())}
 
 
 def main() -> None:
@@ -120,6 +141,8 @@ def main() -> None:
     p.add_argument("--preset", default="smoke")
     p.add_argument("--runs", nargs="+", default=["cold", "warm"], choices=("cold", "warm", "nocache"))
     p.add_argument("--full", action="store_true", help="let each run train to the end")
+    p.add_argument("--programs", action="store_true",
+                   help="also list every program traced or compiled in 0.1 s or more: when it finished, how long it took")
     p.add_argument("--json", default=None)
     p.add_argument("extra", nargs="*", help="more train CLI flags (after --), e.g. -- --num-envs 128")
     args = p.parse_args()
@@ -127,7 +150,7 @@ def main() -> None:
     cache_dir = Path(tempfile.mkdtemp(prefix="startup-cache-"))
     results = []
     for label in args.runs:
-        r = run_once(label, cli_args, cache_dir, args.full)
+        r = run_once(label, cli_args, cache_dir, args.full, args.programs)
         results.append(r)
         print(f"{label}: {r['wall_s']:.1f} s, cache holds {r['cache_files']} files", flush=True)
     rows = []
@@ -160,6 +183,11 @@ def main() -> None:
                       "cache hits": int(t.get("cache_hits", 0)), "cache misses": int(t.get("cache_misses", 0))})
     print("\ninside JAX, launch to the first chunk's results (summed over every program)")
     print_table(jrows, list(jrows[0]))
+    for r in results if args.programs else []:
+        print(f"\n{r['label']}: programs traced or XLA-compiled in 0.1 s or more (s since launch when done)")
+        print_table([{"done at s": f"{e['t']:.2f}", "started at s": f"{e['t'] - e['s']:.2f}", "what": e["what"],
+                      "program": e["name"], "took s": f"{e['s']:.2f}"} for e in r["programs"]],
+                    ["done at s", "started at s", "what", "program", "took s"])
     from bench.common import device_info
     write_json(args.json, {"bench": "startup", "info": device_info(), "args": vars(args), "runs": results})
 

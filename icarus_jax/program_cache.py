@@ -174,7 +174,10 @@ class CachedProgram:
         return plain + sum(flat._cache_size() for flat, _ in self._entries.values())
 
     def _jit(self, fn: Callable, n: int) -> Callable:
-        return jax.jit(fn, donate_argnums=tuple(range(n)) if self.donate else ())
+        def program(*flat_args):
+            return fn(*flat_args)
+        program.__name__ = program.__qualname__ = self.name  # what JAX's logs and profiles call it
+        return jax.jit(program, donate_argnums=tuple(range(n)) if self.donate else ())
 
     def _build(self, treedef: Any, leaves: list) -> tuple[Callable, Any]:
         path = None
@@ -195,6 +198,7 @@ class CachedProgram:
             out_leaves, out_tree = jax.tree_util.tree_flatten(out)
             out_treedef.append(out_tree)
             return out_leaves
+        flat_fn.__name__ = flat_fn.__qualname__ = self.name
 
         self.traced += 1
         try:
