@@ -116,3 +116,31 @@ def test_multi_lap_race():
     assert three["lap_s"][0] >= one["race_s"] * (1 - 1e-4)
     assert three["gate_times_s"][5] >= two["race_s"] * (1 - 1e-4)
     assert two["race_s"] > one["race_s"] + min(three["lap_s"]) * 0.5
+
+
+def test_thrust_margin_reads_the_thrust_a_flight_needed():
+    """bench.thrust_margin against hand-worked flights: a hover needs 1/TW of the most thrust; a
+    level circle at speed v needs sqrt((v^2/R)^2 + g^2 + (drag/m)^2), the drag along the path."""
+    from bench.thrust_margin import circle_speed, thrust_use
+
+    p, dt, n = DroneParams(), 0.02, 200
+    level = np.tile([1.0, 0.0, 0.0, 0.0], (n + 1, 1))
+    hover = thrust_use(np.zeros((n + 1, 3)), level, n, dt)
+    assert np.allclose(hover["use"], 1.0 / p.thrust_to_weight) and np.allclose(hover["speed"], 0.0)
+    assert np.allclose(hover["tilt"], 0.0)
+
+    r, v = 8.0, 12.0
+    phase = v / r * dt * np.arange(n + 1)
+    circle = np.stack([r * np.cos(phase), r * np.sin(phase), np.full(n + 1, 2.5)], axis=1)
+    tilt = np.radians(50.0)  # about the body x axis: the body z axis 50 degrees from vertical
+    tilted = np.tile([np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0], (n + 1, 1))
+    flown = thrust_use(circle, tilted, n, dt)
+    drag = (p.drag_linear_nspm + p.drag_quadratic_ns2pm2 * v) * v / p.mass_kg
+    want = np.sqrt((v * v / r) ** 2 + GRAVITY_MPS2**2 + drag**2) / (p.thrust_to_weight * GRAVITY_MPS2)
+    # Finite differences of a sampled circle: the chord speed and curvature, to 1e-3 here.
+    assert np.allclose(flown["use"], want, rtol=1e-3)
+    assert np.allclose(flown["speed"], v, rtol=1e-3)
+    assert np.allclose(flown["tilt"], 50.0)
+    # Full thrust holds the circle at sqrt(a_max R), a_max = g sqrt(TW^2 - 1): the bound's v_max.
+    assert circle_speed(1.0) == pytest.approx(track_alpha_lap_bound()["v_max_mps"], rel=1e-9)
+    assert circle_speed(1.0 / p.thrust_to_weight) == 0.0  # hover thrust turns nothing
