@@ -10,13 +10,17 @@ the motors give (thrust_to_weight x g), with the speed and the body's tilt from 
 every control step after the first half second of each episode that completed the course.
 Track Alpha's point-mass bound flies the 8 m circle at full thrust; `circle speed at median use`
 is the speed the same circle allows with the policy's median share of thrust (drag-free, as the
-bound). Not a test: a reading of where a policy's margin is.
+bound). With `--collective-offset D` the policy's collective-thrust action is raised by D (of
+its [-1, 1] range, clipped) at every step: whether more thrust asked of the same policy flies faster
+laps, or the policy takes it back. Not a test: a reading of where a policy's margin is.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
@@ -50,11 +54,28 @@ def circle_speed(use: float, params: DroneParams = DroneParams(), radius_m: floa
     return math.sqrt(GRAVITY_MPS2 * math.sqrt(max(tw * tw - 1.0, 0.0)) * radius_m)
 
 
-def measure(path: str, track: str, episodes: int) -> dict:
+@dataclasses.dataclass(frozen=True)
+class CollectiveOffset:
+    """A policy function whose collective-thrust action (action 0) is raised by `offset`; hashable
+    and equal for equal parts, as the evaluator's cache needs."""
+
+    policy_fn: Any
+    offset: float
+
+    def __call__(self, params, obs):
+        import jax.numpy as jnp
+
+        action = self.policy_fn(params, obs)
+        return action.at[0].set(jnp.clip(action[0] + self.offset, -1.0, 1.0))
+
+
+def measure(path: str, track: str, episodes: int, offset: float = 0.0) -> dict:
     from icarus_jax.eval.rollout import evaluate
     from icarus_jax.train.policy import load_policy
 
     policy_fn, params, meta = load_policy(path)
+    if offset:
+        policy_fn = CollectiveOffset(policy_fn, offset)
     result = evaluate(policy_fn, params, episodes=episodes, course=track, trajectories=True,
                       action_mode=meta.get("action_mode", "ctbr"))
     traj = np.asarray(result.trajectories)  # (E, T + 1, 7)
@@ -63,10 +84,10 @@ def measure(path: str, track: str, episodes: int) -> dict:
     parts = [thrust_use(traj[e, :, :3], traj[e, :, 3:7], int(ep["steps"][e]), result.dt_s)
              for e in range(traj.shape[0]) if ep["completed"][e]]
     if not parts:
-        return {"policy": path, "track": track, "completed": 0.0}
+        return {"policy": path, "track": track, "offset": offset, "completed": 0.0}
     cat = {k: np.concatenate([p[k][skip:] for p in parts]) for k in parts[0]}
     use = cat["use"]
-    return {"policy": path, "track": track, "completed": float(np.mean(ep["completed"])),
+    return {"policy": path, "track": track, "offset": offset, "completed": float(np.mean(ep["completed"])),
             "mean lap s": result.kpis["mean_lap_time_s"], "bound s": result.kpis.get("lap_time_bound_s"),
             "use median": float(np.median(use)), "use p90": float(np.percentile(use, 90)),
             "time above 0.9": float(np.mean(use > 0.9)),
@@ -81,6 +102,8 @@ def main() -> None:
     p.add_argument("policies", nargs="*", help="policy folders or runs (default: the shipped policy)")
     p.add_argument("--track", default="track_alpha")
     p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--collective-offset", type=float, nargs="+", default=[0.0],
+                   help="raise the collective-thrust action by each of these (one row per policy and offset)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     from icarus_jax.runtime import configure
@@ -88,7 +111,8 @@ def main() -> None:
     if not args.policies:
         from icarus_jax.train.policy import pretrained_path
         args.policies = [str(pretrained_path())]
-    rows = [measure(path, args.track, args.episodes) for path in args.policies]
+    rows = [measure(path, args.track, args.episodes, offset)
+            for path in args.policies for offset in args.collective_offset]
     print_table(rows, list(max(rows, key=len)))
     write_json(args.json, {"bench": "thrust_margin", "args": vars(args), "rows": rows})
 

@@ -144,3 +144,17 @@ def test_thrust_margin_reads_the_thrust_a_flight_needed():
     # Full thrust holds the circle at sqrt(a_max R), a_max = g sqrt(TW^2 - 1): the bound's v_max.
     assert circle_speed(1.0) == pytest.approx(track_alpha_lap_bound()["v_max_mps"], rel=1e-9)
     assert circle_speed(1.0 / p.thrust_to_weight) == 0.0  # hover thrust turns nothing
+
+
+def test_thrust_margin_offsets_only_the_collective_action():
+    import jax.numpy as jnp
+
+    from bench.thrust_margin import CollectiveOffset
+
+    def policy(params, obs):
+        return jnp.asarray([0.5, -0.2, 0.3, 0.95]) * params
+
+    raised = CollectiveOffset(policy, 0.3)
+    assert np.allclose(raised(1.0, None), [0.8, -0.2, 0.3, 0.95])
+    assert np.allclose(CollectiveOffset(policy, 0.7)(1.0, None), [1.0, -0.2, 0.3, 0.95])  # clipped
+    assert raised == CollectiveOffset(policy, 0.3) and hash(raised) == hash(CollectiveOffset(policy, 0.3))
