@@ -266,9 +266,12 @@ class Drone:
                 and not host.jnt_stiffness.any() and not host.body_gravcomp.any()):
             raise ValueError("Drone's lean substep needs the free-body model of build_mjcf")
         # With the centre of mass on the free joint, the joint-space mass matrix is constant
-        # (diag(m, m, m) and the body-frame inertia), so it is factored once per control step
-        # instead of at every substep.
+        # (diag(m, m, m) and the body-frame inertia), so it is factored once, here, instead of at
+        # every substep.
         self._mass_matrix_constant = bool(np.allclose(host.body_ipos[self._body], 0.0))
+        # Constant, it is computed once here (where MJX's data lines up with MuJoCo's) and put
+        # into the data at every control step; else factored at each control step.
+        self._mass_patch = self._constant_mass_stage(host) if self._mass_matrix_constant else None
 
     def motor_commands(self, action: jax.Array, body_rate: jax.Array) -> jax.Array:
         """Commanded motor thrusts (4,) N, saturated, from the action and body rates (rad/s)."""
@@ -283,6 +286,33 @@ class Drone:
         torque = torque + jnp.cross(body_rate, self._inertia * body_rate)
         wrench = jnp.concatenate([collective[None], torque])
         return jnp.clip(self._mixer @ wrench, 0.0, fmax)
+
+    def _constant_mass_stage(self, host: mujoco.MjModel) -> tuple[tuple[int, ...], tuple[jax.Array, ...]] | None:
+        """What the mass stage writes into `mjx.Data` (the mass matrix, its factorization and the
+        composite inertias it is built from) at the rest pose, as (leaf indices, values), or None
+        where MJX's data does not line up with MuJoCo's. Computed by MuJoCo itself, without
+        compiling anything: its position stage, then its mass stage, each converted by
+        `mjx.put_data`; the leaves that the mass stage changed are the patch, in MJX's own layout."""
+        d = mujoco.MjData(host)
+        mujoco.mj_kinematics(host, d)
+        mujoco.mj_comPos(host, d)
+        before = jax.tree_util.tree_flatten(mjx.put_data(host, d))
+        mujoco.mj_crb(host, d)
+        mujoco.mj_factorM(host, d)
+        after = jax.tree_util.tree_flatten(mjx.put_data(host, d))
+        fresh = jax.tree_util.tree_flatten(mjx.make_data(self.model))
+        if not (before[1] == after[1] == fresh[1]):
+            return None
+        changed = tuple(i for i, (b, a, f) in enumerate(zip(before[0], after[0], fresh[0]))
+                        if not np.array_equal(np.asarray(b), np.asarray(a)) and np.shape(a) == np.shape(f)
+                        and np.asarray(a).dtype == np.asarray(f).dtype)
+        return (changed, tuple(jnp.asarray(after[0][i]) for i in changed)) if changed else None
+
+    def _with_constant_mass(self, data: mjx.Data) -> mjx.Data:
+        leaves, treedef = jax.tree_util.tree_flatten(data)
+        for i, value in zip(*self._mass_patch):
+            leaves[i] = value
+        return jax.tree_util.tree_unflatten(treedef, leaves)
 
     def _position_stage(self, data: mjx.Data) -> mjx.Data:
         """Poses of bodies and sites and the centre-of-mass frame quantities, from qpos."""
@@ -303,7 +333,7 @@ class Drone:
         com_pos, crb, factor_m, com_vel, rne, acceleration and Euler. `data.ctrl` is a record
         of the motor thrusts and is not read here (no actuator stage). When the mass matrix is
         constant (see `__init__`), `data` must hold its factorization already: `control_step`
-        puts it there once per control step."""
+        puts the one computed at construction there at every control step."""
         m = self.model
         d = self._position_stage(data)
         if not self._mass_matrix_constant:
@@ -327,8 +357,11 @@ class Drone:
         """Advance one control step (`substeps` physics steps); returns new data and motor thrusts."""
         p = self.params
         lag = p.physics_dt_s / (p.motor_tau_s + p.physics_dt_s)  # exact for the implicit filter
-        if self._mass_matrix_constant:
-            # Any pose gives the same matrix; a fresh `mjx.make_data` holds none yet.
+        if self._mass_patch is not None:
+            # Any pose gives the same matrix (to float rounding): the rest pose's, computed once.
+            data = self._with_constant_mass(data)
+        elif self._mass_matrix_constant:
+            # Factored once per control step; a fresh `mjx.make_data` holds none yet.
             data = self._mass_stage(self._position_stage(data))
 
         def substep(carry, _):

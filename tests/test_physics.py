@@ -190,3 +190,28 @@ def test_positive_yaw_command_turns_counter_clockwise(ctbr):
         assert (yaw[99] - yaw[49]) / 1.0 == pytest.approx(target, rel=0.05)
         # Yawing level does not tilt the drone.
         assert np.max(np.abs(euler[:100, :2])) < 0.01
+
+
+def test_the_constant_mass_matrix_is_the_drones_mass_and_inertia():
+    """The factorization the control step puts into the data (computed once, by MuJoCo): for a
+    free body with its centre of mass on the joint the joint-space mass matrix is
+    diag(m, m, m, Ixx, Iyy, Izz), in every pose, and MJX's own mass stage agrees at a tilted pose."""
+    params = DroneParams()
+    drone = Drone(params)
+    assert drone._mass_patch is not None  # the default model takes the constant path
+    diag = np.array([params.mass_kg] * 3 + list(params.inertia_kgm2), np.float32)
+    patch = dict(zip(drone._mass_patch[0], drone._mass_patch[1]))
+    leaves = jax.tree_util.tree_flatten_with_path(mjx.make_data(drone.model))[0]
+    by_name = {jax.tree_util.keystr(leaves[i][0]).rsplit(".", 1)[-1]: np.asarray(v) for i, v in patch.items()}
+    m_diag = by_name.get("M", by_name.get("qM"))
+    np.testing.assert_allclose(m_diag, diag, rtol=1e-6)
+    np.testing.assert_allclose(by_name["qLDiagInv"], 1.0 / diag, rtol=1e-6)
+    # MJX's own stages at a tilted, displaced pose give the same values to float rounding.
+    quat = np.array([0.9, 0.3, -0.2, 0.25]) / np.linalg.norm([0.9, 0.3, -0.2, 0.25])
+    data = mjx.make_data(drone.model)
+    data = data.replace(qpos=jnp.asarray(np.concatenate([[3.0, -2.0, 5.0], quat]), jnp.float32))
+    mjx_own = jax.tree_util.tree_leaves(jax.jit(lambda d: drone._mass_stage(drone._position_stage(d)))(data))
+    for i, value in patch.items():
+        if jax.tree_util.keystr(leaves[i][0]).endswith("crb"):
+            continue  # composite inertias are in the world frame: they turn with the body
+        np.testing.assert_allclose(np.asarray(mjx_own[i]), np.asarray(value), rtol=1e-5, atol=1e-7)
