@@ -3,7 +3,7 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
 # packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
@@ -50,6 +50,7 @@ for part in $parts; do case $part in
   default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;
   sweep) TMO=330 run sweep python3 -m icarus_jax.train --seeds 5 --out "$R/sweep" --no-progress;;
   export) TMO=200 run export python3 -m pytest -q -p no:cacheprovider tests/test_export.py;;
+  physics) TMO=200 run physics python3 -m pytest -q -p no:cacheprovider tests/test_physics.py tests/test_substep.py;;
   braxfast) TMO=200 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --brax-curve off --json "$R/brax.json";;
   sweep:*) name=${part#sweep:}; flags=${name#*:}; name=${name%%:*}
     TMO=${SWEEP_TMO:-420} run "$name" python3 -m icarus_jax.train --out "$R/$name" --no-progress ${flags//,/ }
