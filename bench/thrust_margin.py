@@ -40,7 +40,7 @@ def thrust_use(positions: np.ndarray, quats: np.ndarray, steps: int, dt: float,
     a = np.diff(v, axis=0) / dt
     v_mid = 0.5 * (v[1:] + v[:-1])
     speed = np.linalg.norm(v_mid, axis=1)
-    drag = (params.drag_linear_nspm + params.drag_quadratic_ns2pm2 * speed)[:, None] * v_mid / params.mass_kg
+    drag = params.drag_per_speed(speed)[:, None] * v_mid / params.mass_kg
     needed = a + np.array([0.0, 0.0, GRAVITY_MPS2]) + drag
     w, x, y, z = quats[1:steps].T  # MuJoCo's (w, x, y, z)
     body_z_up = 1.0 - 2.0 * (x * x + y * y)
@@ -49,9 +49,10 @@ def thrust_use(positions: np.ndarray, quats: np.ndarray, steps: int, dt: float,
 
 
 def circle_speed(use: float, params: DroneParams = DroneParams(), radius_m: float = TRACK_ALPHA_RADIUS_M) -> float:
-    """Steady speed on a level circle with `use` of the most thrust: v^2 / R = g sqrt((use TW)^2 - 1)."""
-    tw = use * params.thrust_to_weight
-    return math.sqrt(GRAVITY_MPS2 * math.sqrt(max(tw * tw - 1.0, 0.0)) * radius_m)
+    """Steady speed on a level circle with `use` of the most thrust: v^2 / R is the drone's largest
+    level acceleration with that thrust (`DroneParams.max_accel_mps2`); 0 where it cannot hover."""
+    limited = dataclasses.replace(params, thrust_to_weight=use * params.thrust_to_weight)
+    return math.sqrt(limited.max_accel_mps2 * radius_m) if limited.thrust_to_weight > 1.0 else 0.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -68,6 +68,11 @@ class DroneParams:
     def hover_motor_thrust_n(self) -> float:
         return self.mass_kg * GRAVITY_MPS2 / 4.0
 
+    def drag_per_speed(self, speed):
+        """Drag force per unit of air-relative velocity (N per m/s) at `speed` m/s: the drag
+        force is minus this times the air-relative velocity (NumPy or JAX arrays alike)."""
+        return self.drag_linear_nspm + self.drag_quadratic_ns2pm2 * speed
+
     @property
     def max_accel_mps2(self) -> float:
         """Largest horizontal acceleration holding altitude: g * sqrt(TW^2 - 1)."""
@@ -373,7 +378,7 @@ class Drone:
             actual = thrust * scale.thrust
             v_air = data.qvel[:3] - wind_mps
             speed = jnp.sqrt(jnp.sum(v_air**2) + 1e-12)
-            drag = -scale.drag * (p.drag_linear_nspm + p.drag_quadratic_ns2pm2 * speed) * v_air
+            drag = -scale.drag * p.drag_per_speed(speed) * v_air
             # The four rotors as one body wrench: what the site motors of the MJCF would apply
             # (thrust along body z at each rotor, reaction torque about it), without MJX's
             # per-actuator transmission Jacobians. A heavier drone accelerates less under the
