@@ -151,11 +151,14 @@ def _can_render_here() -> bool:
     """
     import mujoco
 
-    backend = getattr(mujoco.GLContext, "__module__", "") or ""
+    context = getattr(mujoco, "GLContext", None)  # absent where MuJoCo was imported with MUJOCO_GL=disable
+    if context is None:
+        return False
+    backend = getattr(context, "__module__", "") or ""
     if backend.startswith("mujoco.glfw") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         return False
     try:
-        ctx = mujoco.GLContext(16, 16)
+        ctx = context(16, 16)
         ctx.make_current()
         ctx.free()
         return True

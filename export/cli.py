@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
-    configure()  # compilation cache, quiet MJX import: loading a policy imports the env
+    configure(gl=False)  # compilation cache, quiet MJX import (no OpenGL): loading a policy imports the env
     from icarus_jax.train.policy import pretrained_path
     from icarus_jax.runfiles import atomic_write
     from icarus_jax.export import c_code, interface, weights

@@ -21,6 +21,11 @@
 - **MJX's import.** `from mujoco import mjx` prints "Failed to import warp: ..." and "Failed to
   import mujoco_warp: ..." when the optional Warp backend is not installed (it is not needed
   here). Exactly those lines are dropped; anything else printed during that import is passed on.
+- **No OpenGL for commands that never render.** With `MUJOCO_GL` unset, importing MuJoCo on
+  Linux loads GLFW, and GLFW starts a Python child process to read its library's version. The
+  training and export commands draw nothing, so `configure(gl=False)` imports MuJoCo with
+  `MUJOCO_GL=disable` (then unsets it again): no child at start-up, whose output a Ctrl-C or a
+  kill at that moment would turn into a stray traceback. A `MUJOCO_GL` the user set is kept.
 """
 
 from __future__ import annotations
@@ -46,11 +51,12 @@ def default_cache_dir() -> Path:
     return Path(base) / "icarus_jax" / "xla"
 
 
-def configure(compile_cache: bool = True) -> Path | None:
+def configure(compile_cache: bool = True, gl: bool = True) -> Path | None:
     """Set up this process (see the module docstring); returns the cache directory in use, if any.
 
-    Call it before the first compilation. Safe to call more than once."""
-    import_mjx_quietly()
+    `gl=False` for a command that never renders (MuJoCo is imported without OpenGL). Call it
+    before the first compilation. Safe to call more than once."""
+    import_mjx_quietly(gl=gl)
     unroll_threefry_on_cpu()
     return enable_compile_cache() if compile_cache else None
 
@@ -86,15 +92,21 @@ def enable_compile_cache() -> Path | None:
     return path
 
 
-def import_mjx_quietly() -> None:
-    """Import `mujoco.mjx` with its two Warp-absent lines dropped and nothing else changed."""
+def import_mjx_quietly(gl: bool = True) -> None:
+    """Import `mujoco.mjx` with its two Warp-absent lines dropped and nothing else changed; with
+    `gl=False` and no `MUJOCO_GL` set, MuJoCo without an OpenGL backend (see the module docstring)."""
     if "mujoco.mjx" in sys.modules:
         return
+    no_gl = not gl and "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules
     captured = io.StringIO()
     try:
+        if no_gl:
+            os.environ["MUJOCO_GL"] = "disable"  # read once, when MuJoCo is first imported
         with contextlib.redirect_stdout(captured):
             from mujoco import mjx  # noqa: F401
     finally:
+        if no_gl:
+            os.environ.pop("MUJOCO_GL", None)
         sys.stdout.write(drop_warp_lines(captured.getvalue()))
         sys.stdout.flush()
 

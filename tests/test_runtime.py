@@ -115,3 +115,33 @@ def test_threefry_compiles_straight_line_on_the_cpu_with_the_same_numbers():
     rolled = jax.jit(lambda *a: _threefry2x32_lowering(*a, use_rolled_loops=True))(k1, k2, x1, x2)
     straight = jax.jit(threefry_2x32)(jnp.stack([k1, k2]), jnp.concatenate([x1, x2]))
     np.testing.assert_array_equal(np.concatenate([np.asarray(r) for r in rolled]), np.asarray(straight))
+
+
+# A fresh interpreter that records every child process and reports what the command left behind.
+_NO_CHILD_PROBE = r"""
+import json, os, sys
+children = []
+sys.addaudithook(lambda ev, args: children.append(str(args[1])[:80]) if ev == "subprocess.Popen" else None)
+from icarus_jax.train.cli import main
+code = main(sys.argv[1:])
+print(json.dumps({"code": code, "children": children, "glfw": "glfw" in sys.modules,
+                  "MUJOCO_GL": os.environ.get("MUJOCO_GL"), "mjx": "mujoco.mjx" in sys.modules}))
+"""
+
+
+def test_the_train_command_starts_no_child_process_and_loads_no_opengl(tmp_path):
+    # A bad value is refused after the set-up (MuJoCo and MJX imported), before anything compiles.
+    env = {k: v for k, v in _env(tmp_path).items() if k != "MUJOCO_GL"}
+    out = _run(["-c", _NO_CHILD_PROBE, "--preset", "smoke", "--num-envs", "0", "--out", str(tmp_path / "r")], env)
+    assert out.returncode == 0, out.stderr
+    seen = __import__("json").loads(out.stdout.strip().splitlines()[-1])
+    assert seen["code"] == 2 and "num_envs" in out.stderr  # the bad value, named
+    assert seen["mjx"] and seen["children"] == [] and not seen["glfw"]
+    assert seen["MUJOCO_GL"] is None  # the process's environment is as it was
+
+
+def test_a_mujoco_gl_the_user_set_is_kept(tmp_path):
+    code = "import os; from icarus_jax.runtime import configure; configure(compile_cache=False, gl=False); print(os.environ['MUJOCO_GL'])"
+    out = _run(["-c", code], _env(tmp_path, MUJOCO_GL="egl"))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "egl"

@@ -132,7 +132,7 @@ def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    configure()  # compilation cache, quiet MJX import: before anything compiles or imports mujoco
+    configure(gl=False)  # compilation cache, quiet MJX import (no OpenGL): before anything compiles or imports mujoco
     from icarus_jax.checkpoint import CheckpointError
     from icarus_jax.progress import MetricsError
     from icarus_jax.runfiles import DiskError, RunFileError
