@@ -20,15 +20,32 @@ import_mjx_quietly()
 
 def add_threefry_flag(parser) -> None:
     """`--threefry`: the CPU's threefry lowering, as the commands compile it or as JAX does."""
-    parser.add_argument("--threefry", choices=("straight", "looped"), default="straight",
+    parser.add_argument("--threefry", choices=("straight", "looped", "none"), default="straight",
                         help="threefry on the CPU: the commands' straight-line form "
-                             "(icarus_jax.runtime), or JAX's own looped one")
+                             "(icarus_jax.runtime), JAX's own looped one, or none: a stand-in "
+                             "without the hash's rounds, to measure what the hash costs (its "
+                             "numbers are not random: for timing only)")
 
 
 def apply_threefry(args) -> None:
     """Compile threefry as `args.threefry` says (before anything compiles)."""
     if args.threefry == "straight":
         unroll_threefry_on_cpu()
+    elif args.threefry == "none":
+        install_hashless_threefry()
+
+
+def install_hashless_threefry() -> None:
+    """Lower threefry2x32 on the CPU as one add and one xor per word instead of its 20 rounds:
+    every random draw site keeps its shape and data flow, without the hash's work."""
+    from jax._src.interpreters import mlir
+    from jax._src.random import threefry2x32 as threefry
+
+    def stand_in(key1, key2, x1, x2):
+        return x1 + key1, x2 ^ key2
+
+    mlir.register_lowering(threefry.threefry2x32_p, mlir.lower_fun(stand_in, multiple_results=True),
+                           platform="cpu")
 
 
 def device_info() -> dict[str, Any]:

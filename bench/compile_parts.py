@@ -3,6 +3,8 @@
     python -m bench.compile_parts                          # the default preset's form on this backend
     python -m bench.compile_parts --parts refresh chunk --json out.json
     python -m bench.compile_parts --in-process           # all in one process, in turn
+    python -m bench.compile_parts --parts chunk --runs 5 # and the compiled chunk's run time
+    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python -m bench.compile_parts --parts chunk --runs 5
 
 The chunk (`make_train_chunk`) is the critical path of a cold start (bench.startup). Here each
 part is traced for the initial state (built first, not timed), lowered and compiled without the
@@ -12,12 +14,15 @@ generator for a pool of starts), one step of the batched training env (physics, 
 auto-reset), one training iteration (refresh, rollout, curriculum, GAE, PPO epochs, metrics), the
 iteration without its metrics (what XLA keeps of them), and the chunk (a scan of iterations).
 Parts overlap: the iteration holds the others, so their times do not add up to it.
+`--runs N` also runs each compiled part N times on the initial state and reports the median,
+so a compiler setting's effect on compile time is read beside its effect on run time.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -38,6 +43,7 @@ def main() -> None:
     p.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
     add_threefry_flag(p)
     p.add_argument("--in-process", action="store_true", help="compile the parts one after the other in this process")
+    p.add_argument("--runs", type=int, default=0, help="also run each compiled part this many times (median reported)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     rows = compile_here(args) if args.in_process or len(args.parts) == 1 else [
@@ -45,7 +51,7 @@ def main() -> None:
     info = device_info()
     print(f"\ncompile time by part on {info['device']} ({info['backend']}), jax {info['jax']}, "
           f"the {args.preset} preset's form")
-    print_table(rows, ["part", "trace_lower_s", "compile_s"])
+    print_table(rows, ["part", "trace_lower_s", "compile_s"] + (["run_s"] if args.runs else []))
     write_json(args.json, {"bench": "compile_parts", "info": info, "args": vars(args), "rows": rows})
 
 
@@ -53,7 +59,7 @@ def _in_child(part: str, args) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "part.json"
         child = subprocess.run([sys.executable, "-m", "bench.compile_parts", "--preset", args.preset, "--parts", part,
-                                "--threefry", args.threefry, "--json", str(out)],
+                                "--threefry", args.threefry, "--runs", str(args.runs), "--json", str(out)],
                                check=True, stdout=subprocess.PIPE, text=True)
         print(next(line for line in child.stdout.splitlines() if "compiled in" in line), flush=True)
         return json.loads(out.read_text())["rows"]
@@ -92,12 +98,27 @@ def compile_here(args) -> list[dict]:
         t0 = time.perf_counter()
         lowered = jax.jit(fn).lower(*fn_args)
         t1 = time.perf_counter()
-        lowered.compile()
+        compiled = lowered.compile()
         t2 = time.perf_counter()
-        rows.append({"part": name, "trace_lower_s": t1 - t0, "compile_s": t2 - t1})
+        row = {"part": name, "trace_lower_s": t1 - t0, "compile_s": t2 - t1}
+        if args.runs:
+            row["run_s"] = statistics.median(_run_times(compiled, fn_args, args.runs))
+        rows.append(row)
         print(f"{name} ({config.num_envs} envs x {config.unroll_length} steps, {config.iterations_per_chunk} "
               f"iterations per chunk): compiled in {t2 - t1:.2f} s", flush=True)
     return rows
+
+
+def _run_times(compiled, fn_args: tuple, runs: int) -> list[float]:
+    """Wall time of each of `runs` calls, after one untimed call (ShapeDtypeStruct inputs become zeros)."""
+    real = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype) if isinstance(a, jax.ShapeDtypeStruct) else a, fn_args)
+    jax.block_until_ready(compiled(*real))
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*real))
+        times.append(time.perf_counter() - t0)
+    return times
 
 
 if __name__ == "__main__":

@@ -145,3 +145,22 @@ def test_a_mujoco_gl_the_user_set_is_kept(tmp_path):
     out = _run(["-c", code], _env(tmp_path, MUJOCO_GL="egl"))
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "egl"
+
+
+def test_the_benches_hashless_threefry_is_the_stand_in_it_says(tmp_path):
+    """bench --threefry none: threefry2x32 lowered as (x1 + k1, x2 ^ k2), in a process of its own
+    (a lowering is process-wide); the real hash gives other words."""
+    code = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.extend.random import threefry_2x32
+key = jnp.array([0x12345678, 0x9ABCDEF0], jnp.uint32); count = jnp.arange(6, dtype=jnp.uint32) * 977
+real = np.asarray(jax.jit(threefry_2x32)(key, count))
+from bench.common import install_hashless_threefry
+install_hashless_threefry()
+fake = np.asarray(jax.jit(lambda k, c: threefry_2x32(k, c) + 0)(key, count))  # a new program: lowered again
+x1, x2 = np.asarray(count[:3]), np.asarray(count[3:])
+print(int((fake == np.concatenate([x1 + np.uint32(0x12345678), x2 ^ np.uint32(0x9ABCDEF0)])).all()), int((real != fake).all()))
+"""
+    out = _run(["-c", code], _env(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-2:] == ["1", "1"]
