@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -32,7 +31,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from bench.common import add_threefry_flag, apply_threefry, device_info, print_table, write_json
+from bench.common import add_threefry_flag, apply_threefry, device_info, print_table, time_call, write_json
 
 PARTS = ("refresh", "env_step", "iteration", "iteration_no_metrics", "chunk")
 
@@ -102,23 +101,18 @@ def compile_here(args) -> list[dict]:
         t2 = time.perf_counter()
         row = {"part": name, "trace_lower_s": t1 - t0, "compile_s": t2 - t1}
         if args.runs:
-            row["run_s"] = statistics.median(_run_times(compiled, fn_args, args.runs))
+            row["run_s"] = _median_run_s(compiled, fn_args, args.runs)
         rows.append(row)
         print(f"{name} ({config.num_envs} envs x {config.unroll_length} steps, {config.iterations_per_chunk} "
               f"iterations per chunk): compiled in {t2 - t1:.2f} s", flush=True)
     return rows
 
 
-def _run_times(compiled, fn_args: tuple, runs: int) -> list[float]:
-    """Wall time of each of `runs` calls, after one untimed call (ShapeDtypeStruct inputs become zeros)."""
+def _median_run_s(compiled, fn_args: tuple, runs: int) -> float:
+    """Median wall time of `runs` calls, after one untimed call (ShapeDtypeStruct inputs become zeros)."""
     real = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype) if isinstance(a, jax.ShapeDtypeStruct) else a, fn_args)
     jax.block_until_ready(compiled(*real))
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*real))
-        times.append(time.perf_counter() - t0)
-    return times
+    return time_call(lambda: jax.block_until_ready(compiled(*real)), runs)[0]
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ own setting kept) and MJX's two Warp lines dropped from every command, nothing e
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -134,7 +135,7 @@ def test_the_train_command_starts_no_child_process_and_loads_no_opengl(tmp_path)
     env = {k: v for k, v in _env(tmp_path).items() if k != "MUJOCO_GL"}
     out = _run(["-c", _NO_CHILD_PROBE, "--preset", "smoke", "--num-envs", "0", "--out", str(tmp_path / "r")], env)
     assert out.returncode == 0, out.stderr
-    seen = __import__("json").loads(out.stdout.strip().splitlines()[-1])
+    seen = json.loads(out.stdout.strip().splitlines()[-1])
     assert seen["code"] == 2 and "num_envs" in out.stderr  # the bad value, named
     assert seen["mjx"] and seen["children"] == [] and not seen["glfw"]
     assert seen["MUJOCO_GL"] is None  # the process's environment is as it was
@@ -157,7 +158,7 @@ key = jnp.array([0x12345678, 0x9ABCDEF0], jnp.uint32); count = jnp.arange(6, dty
 real = np.asarray(jax.jit(threefry_2x32)(key, count))
 from bench.common import install_hashless_threefry
 install_hashless_threefry()
-fake = np.asarray(jax.jit(lambda k, c: threefry_2x32(k, c) + 0)(key, count))  # a new program: lowered again
+fake = np.asarray(jax.jit(lambda k, c: threefry_2x32(k, c))(key, count))  # a new function: lowered again
 x1, x2 = np.asarray(count[:3]), np.asarray(count[3:])
 print(int((fake == np.concatenate([x1 + np.uint32(0x12345678), x2 ^ np.uint32(0x9ABCDEF0)])).all()), int((real != fake).all()))
 """
