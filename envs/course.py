@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from icarus_jax.envs.draws import course_numbers
 from icarus_jax.envs.drone import FLOOR_CLEARANCE_M, GATE_DEPTH_M, GATE_FRAME_WIDTH_M, MAX_GATES
 from icarus_jax.envs.stages import Layout, StageTable
 
@@ -20,13 +21,6 @@ MIN_GATE_Z_M = 0.5  # the seed clamps noisy gate centres above this
 BOUNDS_MARGIN_M = 6.0  # how far beyond the course's box the drone may stray
 CEILING_MARGIN_M = 6.0
 PARKED_Z_M = -10.0  # unused gate slots are parked under the floor
-_TURN_BIAS_STREAM = 0x7B1A5  # folds a course's mean-turn draw out of its key
-# ... and the draws added after it, each from its own stream, so that a stage which leaves their
-# fields at 0 draws exactly the courses it drew before they existed
-_TURN_FLIP_STREAM = 0x7B1A6
-_SPACING_STREAM = 0x7B1A7
-_CLIMB_STREAM = 0x7B1A8
-
 # Track Alpha: the fixed evaluation course of the seed's harness.
 TRACK_ALPHA_N_GATES = 10
 TRACK_ALPHA_RADIUS_M = 8.0
@@ -93,7 +87,7 @@ def track_alpha() -> Course:
 
 
 def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
-                track: Course | None = None, track_lap_gates: int = 1) -> Course:
+                track: Course | None = None, track_lap_gates: int = 1, draws: str = "block") -> Course:
     """Draw a fresh course for one stage row (`StageTable.at(i)`), with the seed's IID noise.
 
     Every layout is computed and the stage's is selected, so the layout is data, not a branch.
@@ -101,8 +95,10 @@ def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
     layout draws: its gates, start and heading with the stage's noise on top. A multi-lap race
     repeats one lap of `track_lap_gates` gates, and a gate keeps its noise in every lap (it is
     one physical gate). Without a track (the default curriculum) that layout is not compiled.
+    `draws` says how the key becomes the course's random numbers (`envs.draws`): "block" (one
+    draw) or "harness_1_0" (the evaluation harness's, number by number).
     """
-    k_turn, k_noise, k_yaw, k_size, k_start, k_head = jax.random.split(key, 6)
+    u = course_numbers(key, stage, max_gates, draws)
     i = jnp.arange(max_gates, dtype=jnp.float32)
     n = stage.n_gates
     zeros = jnp.zeros(max_gates)
@@ -111,26 +107,18 @@ def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
     straight = jnp.stack([stage.spacing * (i + 1), zeros, height], -1)
     slalom = straight.at[:, 1].set(stage.lateral_m * jnp.where(i % 2 == 0, 1.0, -1.0))
     # random: a walk of `spacing` steps turning up to `max_turn_deg` per gate about the course's
-    # mean turn, drawn once per course within +-`turn_bias_deg` (arcs and circles both ways). Its
-    # key is folded out of the course's, so courses without a bias draw as they always have.
+    # mean turn, drawn once per course within +-`turn_bias_deg` (arcs and circles both ways).
     # With `turn_flip` the mean turn changes sign at a random gate (2 .. n-2) of that share of
     # courses: S-bends, and where the turns are sharp, a path that crosses itself (a figure-8).
     # `spacing_noise` varies each step's length and `climb_m` walks the altitude too, within
     # [1 m, 2 x height - 1 m] (the nominal height in the middle of the band).
-    max_turn = stage.max_turn_deg * jnp.pi / 180
-    turns = jax.random.uniform(k_turn, (max_gates,), minval=-max_turn, maxval=max_turn)
-    bias = jax.random.uniform(jax.random.fold_in(key, _TURN_BIAS_STREAM), (), minval=-1.0, maxval=1.0)
-    k_flip, k_flip_at = jax.random.split(jax.random.fold_in(key, _TURN_FLIP_STREAM))
-    flip_at = jax.random.randint(k_flip_at, (), 2, jnp.maximum(n - 1, 3))
-    flipped = (jax.random.uniform(k_flip, ()) < stage.turn_flip) & (i >= flip_at)
-    turns = turns + bias * stage.turn_bias_deg * jnp.pi / 180 * jnp.where(flipped, -1.0, 1.0)
+    flipped = u["flipped"] & (i >= u["flip_at"])
+    turns = u["turn"] + u["bias"] * stage.turn_bias_deg * jnp.pi / 180 * jnp.where(flipped, -1.0, 1.0)
     heading = jnp.cumsum(turns.at[0].set(turns[0] * 0.5))
-    step_len = stage.spacing * (1.0 + stage.spacing_noise * jax.random.uniform(
-        jax.random.fold_in(key, _SPACING_STREAM), (max_gates,), minval=-1.0, maxval=1.0))
+    step_len = stage.spacing * (1.0 + stage.spacing_noise * u["spacing"])
     steps = step_len[:, None] * jnp.stack([jnp.cos(heading), jnp.sin(heading), zeros], -1)
     walk = jnp.cumsum(steps, axis=0) + jnp.array([0.0, 0.0, 1.0]) * stage.height
-    climbs = stage.climb_m * jax.random.uniform(jax.random.fold_in(key, _CLIMB_STREAM), (max_gates,),
-                                                minval=-1.0, maxval=1.0)
+    climbs = stage.climb_m * u["climb"]
     climbed = jnp.clip(stage.height + jnp.cumsum(climbs), 1.0, 2.0 * stage.height - 1.0)
     walk = walk.at[:, 2].set(jnp.where(stage.climb_m > 0, climbed, walk[:, 2]))
     # circle: Track Alpha's family, radius chosen so neighbouring gates are `spacing` apart.
@@ -146,9 +134,7 @@ def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
     is_circle = layout == Layout.CIRCLE
     start_pos = jnp.where(is_circle, c_start, jnp.array([0.0, 0.0, 1.0]) * stage.height)
 
-    noise = jax.random.uniform(k_noise, (max_gates, 3), minval=-1.0, maxval=1.0)
-    yaw_noise = jax.random.uniform(k_yaw, (max_gates,), minval=-1.0, maxval=1.0)
-    size_noise = jax.random.uniform(k_size, (max_gates,), minval=-1.0, maxval=1.0)
+    noise, yaw_noise, size_noise = u["noise"], u["yaw"], u["size"]
     if track is not None:  # settled when building: the default curriculum compiles none of this
         is_track = layout == Layout.TRACK
         pos = jnp.where(is_track, track.pos, pos)
@@ -164,7 +150,7 @@ def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
     yaw = yaw + yaw_noise * stage.yaw_noise_rad
     size = size + size_noise * stage.size_noise
 
-    start_pos = start_pos + jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0) * stage.start_noise_m
+    start_pos = start_pos + u["start"] * stage.start_noise_m
     start_pos = start_pos.at[2].set(jnp.maximum(start_pos[2], MIN_GATE_Z_M))
     to_first = pos[0] - start_pos
     # Facing gate 1; on a circle, along the circle as Track Alpha starts (9 degrees off gate 1 for
@@ -173,7 +159,7 @@ def build_gates(stage: StageTable, key: jax.Array, max_gates: int = MAX_GATES,
     start_yaw = jnp.where(is_circle, c_start_yaw, jnp.arctan2(to_first[1], to_first[0]))
     if track is not None:
         start_yaw = jnp.where(layout == Layout.TRACK, track.start_yaw, start_yaw)
-    start_yaw = start_yaw + jax.random.uniform(k_head, (), minval=-1.0, maxval=1.0) * stage.heading_noise_rad
+    start_yaw = start_yaw + u["heading"] * stage.heading_noise_rad
     return _finish(pos, yaw, size, n, start_pos, start_yaw)
 
 

@@ -28,6 +28,7 @@ from mujoco import mjx
 
 from icarus_jax.envs.course import Course, build_gates, course_events
 from icarus_jax.envs.curriculum import scheduled_params
+from icarus_jax.envs.draws import DRAWS, start_numbers
 from icarus_jax.envs.drone import (
     MAX_GATES, MAX_RACE_GATES, ActionMode, Drone, DroneParams, DynamicsScale, quat_to_mat, yaw_to_quat)
 from icarus_jax.envs.observation import OBS_SIZE, observe
@@ -46,7 +47,6 @@ MEAN_WIND_FRACTION = 0.7  # mean wind is drawn up to this fraction of the limit
 # fraction of the stage's target speed, level, facing gate k (the stage's heading noise on top).
 ALONG_SEGMENT_FRACTION = (0.1, 0.6)
 ALONG_SPEED_FRACTION = 0.5
-_ALONG_STREAM = 0xA10  # folds the along-course draws out of a start's key (the others unchanged)
 
 
 @struct.dataclass
@@ -103,9 +103,13 @@ class RacingEnv(Env):
     def __init__(self, stages: tuple[StageConfig, ...] = DEFAULT_STAGES,
                  action_mode: ActionMode | str = ActionMode.CTBR,
                  drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
-                 max_episode_steps: int = 1000, track: Track | None = None, max_gates: int | None = None):
+                 max_episode_steps: int = 1000, track: Track | None = None, max_gates: int | None = None,
+                 draws: str = "block"):
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps={max_episode_steps}: must be >= 1")
+        if draws not in DRAWS:
+            raise ValueError(f"draws={draws!r}: must be one of {DRAWS}")
+        self.draws = draws  # how a key becomes a start's random numbers (`envs.draws`)
         self.stages = tuple(stages)
         self.table = stack_stages(self.stages)
         needed = required_gates(self.stages, track)
@@ -173,17 +177,17 @@ class RacingEnv(Env):
         """
         stage = jnp.asarray(stage, jnp.int32)
         difficulty = jnp.asarray(difficulty, jnp.float32)
-        k_course, k_wind_dir, k_wind_mag, k_dyn, k_next = jax.random.split(key, 5)
+        k_course, u, k_next = start_numbers(key, ALONG_SEGMENT_FRACTION, self.draws)
         row = self.table.ramped(stage, difficulty)
         course = build_gates(row, k_course, self.max_gates, self.track_course,
-                             len(self.track.gates) if self.track is not None else 1)
-        angle = jax.random.uniform(k_wind_dir, (), minval=-jnp.pi, maxval=jnp.pi)
-        magnitude = jax.random.uniform(k_wind_mag, ()) * row.wind_max_mps * MEAN_WIND_FRACTION
+                             len(self.track.gates) if self.track is not None else 1, self.draws)
+        angle = u["wind_angle"]
+        magnitude = u["wind"] * row.wind_max_mps * MEAN_WIND_FRACTION
         wind_mean = magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle), 0.0])
-        dyn_noise = jax.random.uniform(k_dyn, (3,), minval=-1.0, maxval=1.0) * row.dynamics_noise
+        dyn_noise = u["dynamics"] * row.dynamics_noise
         dyn = DynamicsScale(mass=1.0 + dyn_noise[0], thrust=1.0 + dyn_noise[1], drag=1.0 + dyn_noise[2])
         start_gate = jnp.clip(jnp.asarray(start_gate, jnp.int32), 0, course.n_gates - 1)
-        pos, yaw, vel = self._along_course(jax.random.fold_in(key, _ALONG_STREAM), course, row, start_gate)
+        pos, yaw, vel = self._along_course(u, course, row, start_gate)
         qpos = jnp.concatenate([pos, yaw_to_quat(yaw)])
         qvel = jnp.zeros_like(self._data0.qvel).at[:3].set(vel)
         # float32, not a weak Python-float type: the state must keep one aval through `step`, or
@@ -202,21 +206,18 @@ class RacingEnv(Env):
         obs = self._observe(self._data0.replace(qpos=qpos, qvel=qvel), race, budget)
         return EpisodeStart(qpos=qpos, qvel=qvel, obs=obs, race=race)
 
-    def _along_course(self, key: jax.Array, course: Course, row, start_gate: jax.Array):
+    def _along_course(self, u: dict, course: Course, row, start_gate: jax.Array):
         """(position, yaw, world velocity) of a start before gate `start_gate`: the course's own
-        start for 0, else a point on the segment from the previous gate, moving toward the gate."""
-        k_u, k_speed, k_pos, k_head = jax.random.split(key, 4)
+        start for 0, else a point on the segment from the previous gate, moving toward the gate.
+        `u`: the start's random numbers (`envs.draws.start_numbers`)."""
         prev_gate = course.pos[jnp.maximum(start_gate - 1, 0)]
         gate = course.pos[start_gate]
-        lo, hi = ALONG_SEGMENT_FRACTION
-        u = jax.random.uniform(k_u, (), minval=lo, maxval=hi)
-        jitter = jax.random.uniform(k_pos, (3,), minval=-1.0, maxval=1.0) * row.start_noise_m
-        pos = prev_gate + u * (gate - prev_gate) + jitter
+        jitter = u["along_pos"] * row.start_noise_m
+        pos = prev_gate + u["along"] * (gate - prev_gate) + jitter
         to_gate = gate - pos
         direction = to_gate / jnp.maximum(jnp.linalg.norm(to_gate), 1e-6)
-        speed = jax.random.uniform(k_speed, ()) * ALONG_SPEED_FRACTION * row.target_speed
-        yaw = jnp.arctan2(direction[1], direction[0]) + jax.random.uniform(
-            k_head, (), minval=-1.0, maxval=1.0) * row.heading_noise_rad
+        speed = u["along_speed"] * ALONG_SPEED_FRACTION * row.target_speed
+        yaw = jnp.arctan2(direction[1], direction[0]) + u["along_heading"] * row.heading_noise_rad
         along = start_gate > 0
         return (jnp.where(along, pos, course.start_pos), jnp.where(along, yaw, course.start_yaw),
                 jnp.where(along, speed * direction, 0.0))

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 from flax import struct
 
+from icarus_jax.envs.draws import uniform_block, unit
 from icarus_jax.envs.env import EpisodeStart, RacingEnv
 
 POOL_KEY = "reset_pool"
@@ -157,18 +158,21 @@ class AutoResetWrapper(Wrapper):
         difficulties = jnp.full((self.pool_size,), difficulty)
         # Each option is settled when building: without it, the program is unchanged.
         if self.stage_mix > 0:
-            k_pick, k_which = jax.random.split(jax.random.fold_in(k_draw, _MIX_STREAM))
-            mixed = (jax.random.uniform(k_pick, (self.pool_size,)) < self.stage_mix) & (stage > 0)
-            earlier = jax.random.randint(k_which, (self.pool_size,), 0, jnp.maximum(stage, 1))
+            u = uniform_block(jax.random.fold_in(k_draw, _MIX_STREAM), {"pick": (self.pool_size,),
+                                                                        "which": (self.pool_size,)})
+            mixed = (unit(u["pick"]) < self.stage_mix) & (stage > 0)
+            # uniform over the stages 0 .. stage - 1
+            earlier = jnp.minimum(jnp.floor(unit(u["which"]) * stage), jnp.maximum(stage - 1, 0)).astype(jnp.int32)
             stages = jnp.where(mixed, earlier, stage)
             difficulties = jnp.where(mixed, 1.0, difficulty)
         start_gates = jnp.zeros((self.pool_size,), jnp.int32)
         if self.start_along > 0:
-            k_pick, k_gate = jax.random.split(jax.random.fold_in(k_draw, _ALONG_STREAM))
-            along = jax.random.uniform(k_pick, (self.pool_size,)) < self.start_along
+            u = uniform_block(jax.random.fold_in(k_draw, _ALONG_STREAM), {"pick": (self.pool_size,),
+                                                                          "gate": (self.pool_size,)})
+            along = unit(u["pick"]) < self.start_along
             n_gates = self.env.table.n_gates[stages]
             # uniform over gates 1 .. n-1 (none on a one-gate course)
-            later = 1 + jnp.floor(jax.random.uniform(k_gate, (self.pool_size,)) * (n_gates - 1)).astype(jnp.int32)
+            later = 1 + jnp.floor(unit(u["gate"]) * (n_gates - 1)).astype(jnp.int32)
             start_gates = jnp.where(along & (n_gates > 1), jnp.minimum(later, n_gates - 1), 0)
         return keys, stages, start_gates, difficulties, key
 

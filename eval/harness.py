@@ -36,7 +36,10 @@ name and hash. A track that is Track Alpha (the built-in file, or any with its g
 benchmark itself: one definition, `envs.course.track_alpha()`.
 
 Training draws its courses from split PRNG keys, never from these integer seeds; checkpoint
-selection uses its own seeds (`icarus_jax.eval.selection`), disjoint from both families.
+selection uses its own seeds (`icarus_jax.eval.selection`), disjoint from both families. A key
+becomes an episode's numbers here as in harness 1.0, one `jax.random` call per number
+(`envs.draws`, "harness_1_0"); training draws each course and start as one block instead (the
+same distributions, other numbers, fewer hashes to compile).
 """
 
 from __future__ import annotations
@@ -190,8 +193,9 @@ def make_eval_env(course: EvalCourse = "track_alpha", max_steps: int = MAX_STEPS
     course = resolve_course(course)
     env_class = MaxRandomizationEnv if course == "random_max" else RacingEnv
     track = course if isinstance(course, Track) else None
+    # The benchmark's episodes are harness 1.0's, number for number (`envs.draws`).
     return env_class(stages=(course_stage(course),), action_mode=action_mode,
-                     max_episode_steps=max_steps, drone=drone, track=track)
+                     max_episode_steps=max_steps, drone=drone, track=track, draws="harness_1_0")
 
 
 def harness_hash(course: EvalCourse = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",

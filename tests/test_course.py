@@ -549,12 +549,16 @@ def test_turn_bias_gives_sustained_turns_both_ways_and_nothing_without_it(draw):
     # spacing / (2 sin(turn / 2)) (Track Alpha: 4.94 m apart at 36 deg, radius 8 m).
     gaps = np.linalg.norm(np.diff(np.asarray(c.pos[:, :10]), axis=1), axis=-1)
     np.testing.assert_allclose(gaps, 5.0, atol=1e-4)
-    # Without a bias the draw is the plain random walk as it was before the bias existed: the
-    # last gates of the first three courses, as the version without `turn_bias_deg` drew them.
-    plain = draw(_table(n_gates=10, layout="random", max_turn_deg=40.0), KEYS)
-    np.testing.assert_allclose(np.asarray(plain.pos[:3, 9]), [[29.752073, 33.99903, 1.975176],
-                                                              [45.558907, 4.774687, 2.079767],
-                                                              [48.260002, 2.419219, 2.093989]], atol=1e-5)
+    # Without a bias the walk turns by independent draws in +-max_turn_deg about no mean turn:
+    # every turn inside that band, both ways, and the courses' mean turns centred on zero (the
+    # mean of 9 uniform turns in +-40 deg has a standard deviation of 40 / sqrt(27) = 7.7 deg).
+    plain = draw(_table(n_gates=10, layout="random", max_turn_deg=40.0, yaw_noise_deg=0.0, pos_noise_xy=0.0,
+                        pos_noise_z=0.0), KEYS)
+    t = np.diff(np.unwrap(np.asarray(plain.yaw[:, :10]), axis=1), axis=1)
+    assert np.abs(t).max() <= np.radians(40) + 1e-5
+    assert (t > np.radians(30)).any() and (t < -np.radians(30)).any()
+    mean_turn = t.mean(axis=1)
+    assert abs(mean_turn.mean()) < 3 * np.radians(40 / np.sqrt(27)) / np.sqrt(len(KEYS))
 
 
 def _self_crossings(xy: np.ndarray) -> int:
