@@ -72,7 +72,7 @@ def course_numbers(key: jax.Array, stage, max_gates: int, draws: str = "block") 
             "climb": signed(jax.random.fold_in(key, _CLIMB_STREAM), (m,)),
             "noise": signed(k_noise, (m, 3)), "yaw": signed(k_yaw, (m,)), "size": signed(k_size, (m,)),
             "start": signed(k_start, (3,)), "heading": signed(k_head, ())}
-    _check(draws)
+    check_draws(draws)
     u = uniform_block(key, {"turn": (m,), "flip": (), "flip_at": (), "bias": (), "spacing": (m,),
                             "climb": (m,), "noise": (m, 3), "yaw": (m,), "size": (m,), "start": (3,),
                             "heading": ()})
@@ -100,7 +100,7 @@ def start_numbers(key: jax.Array, along_fraction: tuple[float, float],
             "along_speed": jax.random.uniform(k_speed, ()),
             "along_pos": jax.random.uniform(k_pos, (3,), minval=-1.0, maxval=1.0),
             "along_heading": jax.random.uniform(k_head, (), minval=-1.0, maxval=1.0)}, k_next
-    _check(draws)
+    check_draws(draws)
     k_course, k_draw, k_next = jax.random.split(key, 3)
     u = uniform_block(k_draw, {"wind_angle": (), "wind": (), "dynamics": (3,), "along": (),
                                "along_speed": (), "along_pos": (3,), "along_heading": ()})
@@ -109,6 +109,7 @@ def start_numbers(key: jax.Array, along_fraction: tuple[float, float],
     return k_course, u, k_next
 
 
-def _check(draws: str) -> None:
+def check_draws(draws: str) -> None:
+    """ValueError naming the allowed ways unless `draws` is one of DRAWS."""
     if draws not in DRAWS:
         raise ValueError(f"draws={draws!r}: must be one of {DRAWS}")

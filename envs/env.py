@@ -28,7 +28,7 @@ from mujoco import mjx
 
 from icarus_jax.envs.course import Course, build_gates, course_events
 from icarus_jax.envs.curriculum import scheduled_params
-from icarus_jax.envs.draws import DRAWS, start_numbers
+from icarus_jax.envs.draws import check_draws, start_numbers
 from icarus_jax.envs.drone import (
     MAX_GATES, MAX_RACE_GATES, ActionMode, Drone, DroneParams, DynamicsScale, quat_to_mat, yaw_to_quat)
 from icarus_jax.envs.observation import OBS_SIZE, observe
@@ -107,8 +107,7 @@ class RacingEnv(Env):
                  draws: str = "block"):
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps={max_episode_steps}: must be >= 1")
-        if draws not in DRAWS:
-            raise ValueError(f"draws={draws!r}: must be one of {DRAWS}")
+        check_draws(draws)
         self.draws = draws  # how a key becomes a start's random numbers (`envs.draws`)
         self.stages = tuple(stages)
         self.table = stack_stages(self.stages)

@@ -90,6 +90,17 @@ def test_the_benchmarks_episodes_are_harness_1_0s_number_for_number():
     np.testing.assert_allclose(a.race.course.start_pos, [7.6400585, -2.2902384, 2.589343], **close)
     np.testing.assert_allclose(a.race.course.start_yaw, 1.2679894, **close)
     np.testing.assert_allclose(a.race.wind_mean, [0.06533328, 0.46247646, 0.0], **close)
+    # ... and, independently of any stored value, all 100 benchmark episodes' starts are where
+    # the harness says: within 0.2 m per axis of the circle point half a gate gap before gate 1
+    # (radius 8 m at 2.5 m, at -18 deg), heading along the circle there (72 deg) within 5 deg,
+    # and a horizontal mean wind of at most 0.7 m/s.
+    env = make_eval_env("track_alpha")
+    s = jax.jit(jax.vmap(lambda k: env.start(k, 0, 0.0, 0, 1.0)))(jax.vmap(jax.random.PRNGKey)(jnp.arange(42, 142)))
+    point = np.array([8 * np.cos(-np.pi / 10), 8 * np.sin(-np.pi / 10), 2.5])
+    assert np.abs(np.asarray(s.race.course.start_pos) - point).max() <= 0.2 + 1e-5
+    assert np.abs(np.asarray(s.race.course.start_yaw) - np.radians(72)).max() <= np.radians(5) + 1e-5
+    wind = np.asarray(s.race.wind_mean)
+    assert np.linalg.norm(wind, axis=1).max() <= 0.7 + 1e-6 and np.all(wind[:, 2] == 0.0)
     g = start("random", 10_001, gate=3)
     np.testing.assert_allclose(g.qpos[:3], [15.577392, 3.9703016, 2.456191], **close)
     np.testing.assert_allclose(g.qvel[:3], [0.9605019, 1.7658677, -0.02675341], **close)
