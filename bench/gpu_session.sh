@@ -9,9 +9,11 @@
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
 #   (e.g. reliability:ten:--seeds,10; HELDOUT=N episodes, 0 for none; CADENCE=K adds the grade best/ would have had with an evaluation every K iterations); and run:NAME:FLAGS, one
 #   training command with FLAGS, timed launch to exit; and trainx:NAME:XLAFLAGS, the default preset's
-#   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process). Every run or sweep NAME comes back as
-#   NAME.best.tgz (its best/ policies) and NAME.logs.tgz (metrics, results, config, evaluations);
-#   the logs and tables as logs.tgz. SKIP_INSTALL=1 uses the installed packages (a CPU dry run).
+#   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process). Every run or sweep NAME
+#   of this invocation comes back as one NAME.tgz (its best/ and policy/ folders, metrics, results, config,
+#   evaluations; no checkpoints), the logs and tables as logs.tgz: a call brings back only a few files (8 on
+#   2026-12-23), and a warm machine keeps earlier calls' runs in $WORK. SKIP_INSTALL=1 uses the installed
+#   packages (a CPU dry run).
 set -u
 export PYTHONUNBUFFERED=1
 if [ -z "${SKIP_INSTALL:-}" ]; then export PYTHONPATH=$PWD/.site; fi
@@ -22,13 +24,13 @@ fi
 # Work outside $OUT (checkpoints and event files would not fit what comes back); after every part
 # its runs and the logs are packed into $OUT, so a call cut off by its time limit keeps the parts done.
 O=${OUT:-/tmp/out}; R=${WORK:-/tmp/gpu_session}/r; mkdir -p "$R" "$O"
+since=$(mktemp)  # runs changed after this are this invocation's
 pack() {
   for d in "$R"/*/; do
-    [ -d "$d" ] || continue
+    [ -d "$d" ] && [ "$d" -nt "$since" ] || continue
     name=$(basename "$d")
-    (cd "$R" && find "$name" -path '*/best/*' -type f) | tar czf "$O/$name.best.tgz" -C "$R" -T -
-    (cd "$R" && find "$name" -type f \( -name 'metrics.jsonl' -o -name '*.json' \) -not -path '*/best/*' \
-       -not -path '*/checkpoints/*' -not -path '*/policy/*') | tar czf "$O/$name.logs.tgz" -C "$R" -T -
+    (cd "$R" && find "$name" -type f \( -path '*/best/*' -o -path '*/policy/*' -o -name 'metrics.jsonl' -o -name '*.json' \) \
+       -not -path '*/checkpoints/*') | tar czf "$O/$name.tgz" -C "$R" -T -
   done
   (cd "$R" && find . -maxdepth 1 -type f) | tar czf "$O/logs.tgz" -C "$R" -T -
 }
