@@ -50,6 +50,12 @@ def unit(u: jax.Array) -> jax.Array:
     return 0.5 * (u + 1.0)
 
 
+def uniform_int(u: jax.Array, lo, hi) -> jax.Array:
+    """A number of `uniform_block` mapped to an integer uniform over lo .. hi - 1 (int32; lo
+    where hi <= lo). The clamp keeps float rounding at the top of [0, 1) inside the range."""
+    return jnp.maximum(jnp.minimum(lo + jnp.floor(unit(u) * (hi - lo)), hi - 1), lo).astype(jnp.int32)
+
+
 def course_numbers(key: jax.Array, stage, max_gates: int, draws: str = "block") -> dict[str, jax.Array]:
     """A course's random quantities for one stage row (`StageTable.at(i)`): "turn" (max_gates,)
     uniform in +-max_turn_deg (rad); "flipped" (its mean turn reverses, with probability
@@ -76,9 +82,8 @@ def course_numbers(key: jax.Array, stage, max_gates: int, draws: str = "block") 
     u = uniform_block(key, {"turn": (m,), "flip": (), "flip_at": (), "bias": (), "spacing": (m,),
                             "climb": (m,), "noise": (m, 3), "yaw": (m,), "size": (m,), "start": (3,),
                             "heading": ()})
-    flip_at = jnp.minimum(2 + jnp.floor(unit(u["flip_at"]) * (flip_hi - 2)), flip_hi - 1)
     u.update(turn=u["turn"] * max_turn, flipped=unit(u.pop("flip")) < stage.turn_flip,
-             flip_at=flip_at.astype(jnp.int32))
+             flip_at=uniform_int(u["flip_at"], 2, flip_hi))
     return u
 
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 from flax import struct
 
-from icarus_jax.envs.draws import uniform_block, unit
+from icarus_jax.envs.draws import uniform_block, uniform_int, unit
 from icarus_jax.envs.env import EpisodeStart, RacingEnv
 
 POOL_KEY = "reset_pool"
@@ -161,8 +161,7 @@ class AutoResetWrapper(Wrapper):
             u = uniform_block(jax.random.fold_in(k_draw, _MIX_STREAM), {"pick": (self.pool_size,),
                                                                         "which": (self.pool_size,)})
             mixed = (unit(u["pick"]) < self.stage_mix) & (stage > 0)
-            # uniform over the stages 0 .. stage - 1
-            earlier = jnp.minimum(jnp.floor(unit(u["which"]) * stage), jnp.maximum(stage - 1, 0)).astype(jnp.int32)
+            earlier = uniform_int(u["which"], 0, stage)  # uniform over the stages 0 .. stage - 1
             stages = jnp.where(mixed, earlier, stage)
             difficulties = jnp.where(mixed, 1.0, difficulty)
         start_gates = jnp.zeros((self.pool_size,), jnp.int32)
@@ -172,8 +171,8 @@ class AutoResetWrapper(Wrapper):
             along = unit(u["pick"]) < self.start_along
             n_gates = self.env.table.n_gates[stages]
             # uniform over gates 1 .. n-1 (none on a one-gate course)
-            later = 1 + jnp.floor(unit(u["gate"]) * (n_gates - 1)).astype(jnp.int32)
-            start_gates = jnp.where(along & (n_gates > 1), jnp.minimum(later, n_gates - 1), 0)
+            later = uniform_int(u["gate"], 1, n_gates)
+            start_gates = jnp.where(along & (n_gates > 1), later, 0)
         return keys, stages, start_gates, difficulties, key
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from icarus_jax.envs.course import build_gates
-from icarus_jax.envs.draws import course_numbers, uniform_block, unit
+from icarus_jax.envs.draws import course_numbers, uniform_block, uniform_int, unit
 from icarus_jax.envs.stages import DEFAULT_STAGES, stack_stages
 
 _RANDOM = ("random_bits", "random_split", "random_fold_in", "threefry2x32")
@@ -54,6 +54,18 @@ def test_numbers_fill_the_interval_and_unit_maps_it_to_zero_one():
     np.testing.assert_allclose(np.asarray(unit(jnp.array([-1.0, 0.0, 0.5]))), [0.0, 0.5, 0.75])
     z = np.asarray(unit(jnp.asarray(u)))
     assert z.min() >= 0.0 and z.max() < 1.0
+
+
+def test_uniform_int_maps_the_interval_onto_lo_to_hi_minus_one():
+    # unit(u) = 0, 1/4, 1/2, 3/4 and just below 1 over 4 integers from 2: 2, 3, 4, 5 and 5.
+    u = jnp.array([-1.0, -0.5, 0.0, 0.5, np.nextafter(np.float32(1.0), np.float32(0.0))])
+    np.testing.assert_array_equal(np.asarray(uniform_int(u, 2, 6)), [2, 3, 4, 5, 5])
+    # An empty range gives lo; the bounds may be arrays (one per number).
+    np.testing.assert_array_equal(np.asarray(uniform_int(jnp.array([0.9, -0.9]), 3, 3)), [3, 3])
+    np.testing.assert_array_equal(np.asarray(uniform_int(jnp.array([0.9, 0.9]), 1, jnp.array([2, 11]))), [1, 10])
+    # Uniform: each of 7 values about 1/7 of 70,000 draws.
+    counts = np.bincount(np.asarray(uniform_int(uniform_block(jax.random.PRNGKey(1), {"x": (70_000,)})["x"], 0, 7)))
+    assert len(counts) == 7 and np.all(np.abs(counts - 10_000) < 5 * np.sqrt(10_000))
 
 
 def test_a_course_hashes_its_key_once():
