@@ -25,6 +25,7 @@ fi
 # its runs and the logs are packed into $OUT, so a call cut off by its time limit keeps the parts done.
 O=${OUT:-/tmp/out}; R=${WORK:-/tmp/gpu_session}/r; mkdir -p "$R" "$O"
 since=$(mktemp)  # runs changed after this are this invocation's
+trap 'rm -f "$since"' EXIT
 pack() {
   for d in "$R"/*/; do
     [ -d "$d" ] && [ "$d" -nt "$since" ] || continue
