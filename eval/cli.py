@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pilot", choices=("scripted",), help="score the scripted reference pilot")
     p.add_argument("--pretrained", action="store_true", help="score the policy shipped in the package")
     p.add_argument("--episodes", type=int, default=None, help="episodes (default 100, seeds 42 + i)")
+    p.add_argument("--seed-base", type=int, default=None, metavar="N",
+                   help="episode i flies seed N + i (default 42, on random courses 10000; another "
+                   "base is not the benchmark: e.g. a set of courses for choosing between policies)")
     p.add_argument("--course", choices=COURSES, default="track_alpha",
                    help="track_alpha (the benchmark), random (held-out 10-gate courses of the last stage, "
                    "seeds 10000 + i) or random_max (the same courses with the last stage's dynamics "
@@ -65,6 +68,11 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CliError("give exactly one of RUN_OR_CHECKPOINT, --pilot scripted or --pretrained")
     if args.episodes is not None and args.episodes < 1:
         raise CliError(f"--episodes {args.episodes}: must be >= 1")
+    if args.seed_base is not None:
+        episodes = 100 if args.episodes is None else args.episodes
+        if not 0 <= args.seed_base <= 2**32 - 1 - episodes:
+            raise CliError(f"--seed-base {args.seed_base}: must be in [0, {2**32 - 1 - episodes}] "
+                           f"(seeds are uint32, {episodes} episodes)")
     if args.track is not None and args.course != "track_alpha":
         raise CliError(f"--track and --course {args.course}: give one course")
     if args.laps is not None and args.track is None:
@@ -152,7 +160,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         result = evaluate(
             policy_fn, params, episodes=args.episodes or harness.N_EPISODES_DEFAULT, course=course,
-            max_steps=args.max_steps, action_mode=action_mode, trajectories=record)
+            max_steps=args.max_steps, seed_base=args.seed_base, action_mode=action_mode, trajectories=record)
     except ValueError as err:
         raise CliError(str(err)) from err
     wall = time.perf_counter() - t0

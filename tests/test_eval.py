@@ -291,6 +291,7 @@ def test_video_of_one_episode(pilot, tmp_path):
     ["--pilot", "scripted", "--track", "figure8", "--laps", "0"],
     ["--pilot", "scripted", "--track", "figure8", "--laps", "5"],  # 40 gates: more than 32
     ["--pilot", "scripted", "--track", "figure8", "--course", "random"],
+    ["--pilot", "scripted", "--seed-base", "-1"], ["--pilot", "scripted", "--seed-base", str(2**32 - 100)],
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, capsys):
     assert cli.main(argv) == 2
@@ -310,6 +311,15 @@ def test_cli_scores_the_scripted_pilot(pilot, tmp_path, capsys):
     assert doc["kpis"]["completion_rate"] == pilot.kpis["completion_rate"]
     assert doc["config"]["policy"] == "scripted_pilot"
     assert np.load(tmp_path / "t.npz")["positions"].shape[0] == PILOT_EPISODES
+    assert doc["eval"]["seed_base"] == 42 and doc["kpis"]["benchmark"] is False  # fewer steps
+    # Another seed base flies other episodes through the same compiled rollout: seeds 30000 + i,
+    # the first of them the episode `--seed-base 30000` would also fly first.
+    assert cli.main(argv[:-4] + ["--seed-base", "30000", "--json", str(tmp_path / "s.json"),
+                                 "--trajectories", str(tmp_path / "s.npz")]) == 0
+    assert f"seeds 30000..{30000 + PILOT_EPISODES - 1}," in capsys.readouterr().out
+    other = _strict((tmp_path / "s.json").read_text(encoding="utf-8"))
+    assert other["eval"]["seed_base"] == 30000
+    assert list(np.load(tmp_path / "s.npz")["seed"]) == list(range(30000, 30000 + PILOT_EPISODES))
 
 
 def test_random_course_family_is_defined():
