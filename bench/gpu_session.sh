@@ -43,7 +43,7 @@ t0=$(date +%s)
 run() { local name=$1; shift; echo "=== $name $(($(date +%s) - t0)) s"; timeout "$TMO" "$@" > "$R/$name.log" 2>&1; echo "rc=$?" >> "$R/$name.log"; tail -25 "$R/$name.log"; }
 for part in $parts; do case $part in
   env) TMO=150 run env python3 -m bench.env_throughput --batch 8192 65536 --steps 50 --repeats 5 --policy --reference --json "$R/env.json";;
-  profile) TMO=120 run profile python3 -m bench.profile_step --envs 8192 --env-step --json "$R/profile.json";;
+  profile) TMO=150 run profile python3 -m bench.profile_step --envs 8192 --env-step --trace "$R/trace" --json "$R/profile.json";;
   train) TMO=240 run train python3 -m bench.train_throughput --envs 8192 32768 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train.json";;
   trainx:*) name=${part#trainx:}; flags=${name#*:}; name=${name%%:*}  # the default preset's throughput with XLA_FLAGS=FLAGS
     XLA_FLAGS="$flags" TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train_$name.json";;

@@ -23,6 +23,10 @@ other work hits them alike), and compared with the whole fused iteration (train/
   ppo update     all epochs x minibatches of the PPO update on a fixed batch
   curriculum     the curriculum scan over the iteration's (unroll, envs) episode outcomes
 
+With --trace the fused chunk's profile is written for TensorBoard/Perfetto and summarized here:
+per device stream, the kernels' busy share of the traced span, the gaps between kernels, and the
+kernels that took the most time (on a GPU, whether the iteration waits on kernels or on launches).
+
 "share" is each part's time per iteration over the fused iteration's. `--clock cpu` times by
 this process's CPU time instead of wall time: steadier on a CPU shared with other work (on a
 GPU keep wall time). Compiled programs go to the persistent compilation cache
@@ -247,9 +251,10 @@ def main() -> None:
         r["ms_per_call"], r["ms_per_iter"] = ms, ms * r["calls_per_iter"]
     whole = fused_ms / args.chunk
     if args.trace:
-        with jax.profiler.trace(args.trace):
+        with jax.profiler.trace(args.trace, create_perfetto_trace=True):
             fused()
         print(f"trace of one {args.chunk}-iteration chunk in {args.trace} (tensorboard --logdir {args.trace})")
+        print_trace_summary(trace_summary(args.trace))
 
     for r in rows:
         r["share"] = f"{100 * r['ms_per_iter'] / whole:.1f}%"
@@ -270,6 +275,67 @@ def main() -> None:
           "(reset is a check, inside env logic today; with --env-step, env step ~ physics + env logic)")
     write_json(args.json, {"bench": "profile_step", "info": info, "args": vars(args),
                            "config": cfg.to_json(), "rows": rows})
+
+
+def trace_summary(trace_dir: str, top: int = 25) -> dict:
+    """The newest Perfetto trace under `trace_dir`, summarized: for each device stream (processes
+    named for a GPU/TPU device), its kernel count, traced span, busy time, gap quantiles and the
+    `top` kernels by total time; and the host's `top` events by total time."""
+    import collections
+    import glob
+    import gzip
+    import json
+
+    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True), key=os.path.getmtime)
+    if not paths:
+        raise FileNotFoundError(f"{trace_dir}: no *.trace.json.gz (written by create_perfetto_trace)")
+    with gzip.open(paths[-1], "rt") as f:
+        doc = json.load(f)
+    events = doc["traceEvents"] if isinstance(doc, dict) else doc
+    process = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+               if e.get("ph") == "M" and e.get("name") == "process_name"}
+    thread = {(e["pid"], e.get("tid")): e.get("args", {}).get("name", "") for e in events
+              if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    is_device = lambda pid: any(k in process.get(pid, "").lower() for k in ("gpu", "tpu", "/device:"))  # noqa: E731
+
+    def totals(es):
+        t = collections.defaultdict(lambda: [0, 0.0])
+        for e in es:
+            t[e["name"]][0] += 1
+            t[e["name"]][1] += e.get("dur", 0.0)
+        return [{"name": n, "count": c, "ms": us / 1e3} for n, (c, us) in sorted(t.items(), key=lambda kv: -kv[1][1])[:top]]
+
+    spans = [e for e in events if e.get("ph") == "X"]
+    streams = collections.defaultdict(list)
+    for e in spans:
+        if is_device(e["pid"]):
+            streams[(e["pid"], e.get("tid"))].append(e)
+    out = {"file": paths[-1], "streams": [], "host_top": totals([e for e in spans if not is_device(e["pid"])])}
+    for key, es in sorted(streams.items(), key=lambda kv: -len(kv[1])):
+        es.sort(key=lambda e: e["ts"])
+        span = es[-1]["ts"] + es[-1].get("dur", 0.0) - es[0]["ts"]
+        busy = sum(e.get("dur", 0.0) for e in es)
+        gaps = sorted(max(0.0, b["ts"] - (a["ts"] + a.get("dur", 0.0))) for a, b in zip(es, es[1:]))
+        q = lambda x: gaps[min(len(gaps) - 1, int(x * len(gaps)))] if gaps else 0.0  # noqa: E731
+        out["streams"].append({"process": process.get(key[0], ""), "thread": thread.get(key, ""), "kernels": len(es),
+                               "span_ms": span / 1e3, "busy_ms": busy / 1e3, "busy_share": busy / span if span else 0.0,
+                               "gap_median_us": q(0.5), "gap_p90_us": q(0.9), "top": totals(es)})
+    return out
+
+
+def print_trace_summary(summary: dict) -> None:
+    print(f"\ntrace summary ({summary['file']})")
+    if not summary["streams"]:
+        print("no device streams in the trace (a CPU run): the host's events")
+    for s in summary["streams"]:
+        print(f"{s['process']} / {s['thread']}: {s['kernels']} kernels, span {s['span_ms']:.2f} ms, busy "
+              f"{s['busy_ms']:.2f} ms ({100 * s['busy_share']:.0f}%), gaps median {s['gap_median_us']:.1f} us, "
+              f"p90 {s['gap_p90_us']:.1f} us")
+        print_table([{"ms": f"{k['ms']:.3f}", "count": k["count"], "kernel": k["name"][:100]} for k in s["top"]],
+                    ["ms", "count", "kernel"])
+    if not summary["streams"]:
+        print_table([{"ms": f"{k['ms']:.3f}", "count": k["count"], "event": k["name"][:100]} for k in summary["host_top"]],
+                    ["ms", "count", "event"])
 
 
 def _print(rows: list[dict]) -> None:
