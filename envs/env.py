@@ -42,6 +42,7 @@ ACTION_SIZE = 4
 GUST_TAU_S = 1.0  # Ornstein-Uhlenbeck correlation time of gusts
 GUST_SIGMA_FRACTION = 0.3  # gust standard deviation as a fraction of the stage's wind limit
 MEAN_WIND_FRACTION = 0.7  # mean wind is drawn up to this fraction of the limit
+LIMITS_STREAM = 0x11D175  # folded into a start's key for its at-the-limits draw (RacingEnv.limits_fraction)
 # A start before a later gate k (`start(..., start_gate=k)`): the drone on the segment from gate
 # k-1 to gate k, this fraction of the way along it (uniform), moving toward gate k at up to this
 # fraction of the stage's target speed, level, facing gate k (the stage's heading noise on top).
@@ -104,9 +105,14 @@ class RacingEnv(Env):
                  action_mode: ActionMode | str = ActionMode.CTBR,
                  drone: DroneParams = DroneParams(), reward: RewardParams = RewardParams(),
                  max_episode_steps: int = 1000, track: Track | None = None, max_gates: int | None = None,
-                 draws: str = "block"):
+                 draws: str = "block", limits_fraction: float = 0.0):
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps={max_episode_steps}: must be >= 1")
+        if not 0.0 <= limits_fraction <= 1.0:
+            raise ValueError(f"limits_fraction={limits_fraction}: must be in [0, 1]")
+        # The share of episode starts whose dynamics and mean wind are moved to the stage's limits
+        # (`at_limits`); 0 draws every start as the seed's uniform randomization does.
+        self.limits_fraction = float(limits_fraction)
         check_draws(draws)
         self.draws = draws  # how a key becomes a start's random numbers (`envs.draws`)
         self.stages = tuple(stages)
@@ -185,6 +191,11 @@ class RacingEnv(Env):
         wind_mean = magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle), 0.0])
         dyn_noise = u["dynamics"] * row.dynamics_noise
         dyn = DynamicsScale(mass=1.0 + dyn_noise[0], thrust=1.0 + dyn_noise[1], drag=1.0 + dyn_noise[2])
+        if self.limits_fraction > 0.0:  # static: without it the draws are number for number as before
+            extreme = jax.random.uniform(jax.random.fold_in(key, LIMITS_STREAM)) < self.limits_fraction
+            lim_dyn, lim_wind = at_limits(dyn, wind_mean, row.dynamics_noise, row.wind_max_mps)
+            dyn = jax.tree_util.tree_map(lambda a, b: jnp.where(extreme, b, a), dyn, lim_dyn)
+            wind_mean = jnp.where(extreme, lim_wind, wind_mean)
         start_gate = jnp.clip(jnp.asarray(start_gate, jnp.int32), 0, course.n_gates - 1)
         pos, yaw, vel = self._along_course(u, course, row, start_gate)
         qpos = jnp.concatenate([pos, yaw_to_quat(yaw)])
@@ -337,6 +348,19 @@ class RacingEnv(Env):
             episode_difficulty=race.difficulty, start_gate=race.start_gate,
             gate_speed=race.gate_speed, gate_step=race.gate_step)
         return data, race, obs, reward, outcome, terms
+
+
+def at_limits(dyn: DynamicsScale, wind_mean: jax.Array, dynamics_noise, wind_max_mps) -> tuple[DynamicsScale, jax.Array]:
+    """Dynamics and mean wind pushed to a stage's limits: each multiplier to 1 +- dynamics_noise on
+    the side of 1 it was drawn on, the mean wind to the stage's wind limit in its drawn direction
+    (the `random_max` evaluation's conditions, and training's with `limits_fraction`)."""
+    def extreme(scale):
+        return 1.0 + jnp.where(scale >= 1.0, 1.0, -1.0) * dynamics_noise
+
+    speed = jnp.linalg.norm(wind_mean)
+    direction = jnp.where(speed > 0.0, wind_mean / jnp.maximum(speed, 1e-9), jnp.array([1.0, 0.0, 0.0]))
+    return (DynamicsScale(mass=extreme(dyn.mass), thrust=extreme(dyn.thrust), drag=extreme(dyn.drag)),
+            wind_max_mps * direction)
 
 
 def make_env(**kwargs: Any) -> RacingEnv:

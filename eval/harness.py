@@ -53,12 +53,11 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from icarus_jax.envs.course import (
     TRACK_ALPHA_GATE_SIZE_M, TRACK_ALPHA_HEIGHT_M, TRACK_ALPHA_N_GATES, TRACK_ALPHA_RADIUS_M)
-from icarus_jax.envs.drone import DroneParams, DynamicsScale
-from icarus_jax.envs.env import RacingEnv
+from icarus_jax.envs.drone import DroneParams
+from icarus_jax.envs.env import RacingEnv, at_limits
 from icarus_jax.envs.stages import SEED_STAGES, StageConfig
 from icarus_jax.envs.tracks import Track, TrackNoise, is_track_alpha, load_track, track_hash, track_stage
 
@@ -173,17 +172,9 @@ class MaxRandomizationEnv(RacingEnv):
         start = super().start(key, stage, speed_progress, start_gate, difficulty)
         race = start.race
         row = self.table.at(race.episode_stage)
-
-        def extreme(scale):
-            return 1.0 + jnp.where(scale >= 1.0, 1.0, -1.0) * row.dynamics_noise
-
-        wind = race.wind_mean
-        speed = jnp.linalg.norm(wind)
-        direction = jnp.where(speed > 0.0, wind / jnp.maximum(speed, 1e-9), jnp.array([1.0, 0.0, 0.0]))
-        dyn = DynamicsScale(mass=extreme(race.dyn.mass), thrust=extreme(race.dyn.thrust),
-                            drag=extreme(race.dyn.drag))
+        dyn, wind_mean = at_limits(race.dyn, race.wind_mean, row.dynamics_noise, row.wind_max_mps)
         # Dynamics and wind do not enter the first observation, so it stays as drawn.
-        return start.replace(race=race.replace(dyn=dyn, wind_mean=row.wind_max_mps * direction))
+        return start.replace(race=race.replace(dyn=dyn, wind_mean=wind_mean))
 
 
 @functools.lru_cache(maxsize=8)

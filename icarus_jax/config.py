@@ -33,6 +33,7 @@ class TrainConfig:
     demotion_patience: float = 10.0  # windows of a stage's own episodes before it can demote
     stage_mix: float = 0.0  # fraction of reset-pool starts drawn from earlier stages
     start_along: float = 0.5  # fraction of reset-pool starts placed before a random later gate
+    limits_fraction: float = 0.0  # fraction of episodes with dynamics and mean wind at the stage's limits (random_max's conditions)
     ramp_rungs: int = 4  # rungs of each later stage's difficulty ramp from the previous stage (0: none)
     ramp_threshold: float = 1.0  # window success that climbs a rung below the stage's own values (or the stage's threshold, if lower)
     start_stage: int = 0  # the curriculum stage training starts in (negative: from the last, -1 the last)
@@ -113,6 +114,7 @@ class TrainConfig:
         need(1 <= self.demotion_patience <= 1000, "demotion_patience", "in [1, 1000] windows")
         need(0 <= self.stage_mix <= 0.9, "stage_mix", "in [0, 0.9]")
         need(0 <= self.start_along <= 0.9, "start_along", "in [0, 0.9]")
+        need(0 <= self.limits_fraction <= 1, "limits_fraction", "in [0, 1]")
         need(0 <= self.ramp_rungs <= 16, "ramp_rungs", "in [0, 16] (0: no ramp)")
         need(0 < self.ramp_threshold <= 1, "ramp_threshold", "in (0, 1]")
         need(-64 <= self.start_stage < 64, "start_stage", "a stage index (negative counts from the last stage)")
@@ -177,7 +179,7 @@ def split_run_config(doc: dict[str, Any]) -> tuple["TrainConfig", list]:
 RESUME_OVERRIDABLE = frozenset({
     "total_steps", "max_episode_steps", "update_epochs", "learning_rate", "gamma", "gae_lambda",
     "clip_eps", "ent_coef", "vf_coef", "max_grad_norm", "reward_scale", "stall_penalty",
-    "normalize_advantage", "bonus_form", "start_along", "ramp_threshold",
+    "normalize_advantage", "bonus_form", "start_along", "limits_fraction", "ramp_threshold",
     "checkpoint_every_chunks", "keep_checkpoints", "eval_every_chunks", "eval_episodes", "devices",
     "promotion_check", "demotion_threshold", "demotion_patience", "stage_mix"})
 # Fixed for the life of a run, each with the reason a resume refuses to change it.

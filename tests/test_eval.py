@@ -363,6 +363,35 @@ def test_max_randomization_family_draws_extreme_dynamics_and_full_wind():
 
 # -- checkpoint selection on validation episodes ----------------------------------------------------
 
+def test_limits_fraction_moves_that_share_of_training_starts_to_the_stages_limits():
+    # Training's block draws of the last stage's courses, 2,000 starts: with limits_fraction f, a
+    # share f of them (binomial: 4 sigma is 0.041 at f = 0.3) gets random_max's conditions, the
+    # rest is the ordinary draw number for number, and every course is the same.
+    from icarus_jax.envs.env import RacingEnv
+    stage = harness.course_stage("random")
+    keys = jax.random.split(jax.random.PRNGKey(7), 2000)
+    envs = {f: RacingEnv(stages=(stage,), limits_fraction=f) for f in (0.0, 0.3, 1.0)}
+    drawn = jax.jit(lambda k: {f: jax.vmap(e.reset)(k).info["race"] for f, e in envs.items()})(keys)
+    base, some, every = drawn[0.0], drawn[0.3], drawn[1.0]
+    for race in (some, every):
+        np.testing.assert_array_equal(np.asarray(race.course.pos), np.asarray(base.course.pos))
+    mass0, wind0 = np.asarray(base.dyn.mass), np.asarray(base.wind_mean)
+    assert np.all(np.abs(mass0 - 1.0) < 0.1) and np.all(np.linalg.norm(wind0, axis=-1) <= 0.7 * 3.0 + 1e-5)
+    for name in ("mass", "thrust", "drag"):
+        x, x0 = np.asarray(getattr(every.dyn, name)), np.asarray(getattr(base.dyn, name))
+        np.testing.assert_allclose(np.abs(x - 1.0), 0.1, atol=1e-6)
+        np.testing.assert_array_equal(np.sign(x - 1.0), np.sign(x0 - 1.0))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(every.wind_mean), axis=-1), 3.0, rtol=1e-5)
+    moved = np.abs(np.asarray(some.dyn.mass) - 1.0) > 0.1 - 1e-6
+    assert abs(moved.mean() - 0.3) < 0.041
+    np.testing.assert_array_equal(np.asarray(some.dyn.mass)[moved], np.asarray(every.dyn.mass)[moved])
+    np.testing.assert_array_equal(np.asarray(some.wind_mean)[moved], np.asarray(every.wind_mean)[moved])
+    np.testing.assert_array_equal(np.asarray(some.dyn.thrust)[~moved], np.asarray(base.dyn.thrust)[~moved])
+    np.testing.assert_array_equal(np.asarray(some.wind_mean)[~moved], wind0[~moved])
+    with pytest.raises(ValueError, match="limits_fraction"):
+        RacingEnv(stages=(stage,), limits_fraction=1.5)
+
+
 def test_validation_seeds_are_disjoint_from_benchmark_and_held_out():
     from icarus_jax.eval import selection
     n = 10_000  # TrainConfig's largest eval_episodes

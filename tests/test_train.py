@@ -262,6 +262,7 @@ def test_best_checkpoint_is_chosen_on_validation_not_on_the_benchmark(tmp_path):
     (["--preset", "nope"], "preset"),
     (["--no-such-field", "1"], "no-such-field"),
     (["--start-along", "0.95"], "start_along"),
+    (["--limits-fraction", "1.5"], "limits_fraction"),
     (["--bonus-form", "shaped"], "bonus_form"),
     (["--start-stage", "4"], "start_stage"),
     (["--start-stage", "-5"], "start_stage"),  # the default's four stages: -4..3

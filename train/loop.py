@@ -76,7 +76,8 @@ def env_for(config: TrainConfig) -> RacingEnv:
         stages = with_track_stage(stages, track)
     return make_env(stages=stages, action_mode=config.action_mode,
                     reward=RewardParams(stall_penalty=config.stall_penalty, bonus_form=config.bonus_form),
-                    max_episode_steps=config.max_episode_steps, track=track)
+                    max_episode_steps=config.max_episode_steps, track=track,
+                    limits_fraction=config.limits_fraction)
 
 
 class _StopFlag:
