@@ -57,7 +57,7 @@ import jax
 from icarus_jax.envs.course import (
     TRACK_ALPHA_GATE_SIZE_M, TRACK_ALPHA_HEIGHT_M, TRACK_ALPHA_N_GATES, TRACK_ALPHA_RADIUS_M)
 from icarus_jax.envs.drone import DroneParams
-from icarus_jax.envs.env import RacingEnv, at_limits
+from icarus_jax.envs.env import RacingEnv
 from icarus_jax.envs.stages import SEED_STAGES, StageConfig
 from icarus_jax.envs.tracks import Track, TrackNoise, is_track_alpha, load_track, track_hash, track_stage
 
@@ -160,33 +160,18 @@ def lap_bound(course: EvalCourse, drone: DroneParams = DroneParams()) -> dict[st
     return {"race_s": bound["race_s"], "lap_s": bound["lap_s"], "through": bound["through"]}
 
 
-class MaxRandomizationEnv(RacingEnv):
-    """The "random_max" family: every episode's draw pushed to the limits of its stage.
-
-    The course, start and directions are the ordinary draw's (the same seed gives the same course
-    as "random"); the mass, thrust and drag multipliers go to 1 +- dynamics_noise on the side of 1
-    they were drawn on, and the mean wind to the stage's wind limit in its drawn direction.
-    """
-
-    def start(self, key, stage, speed_progress=0.0, start_gate=0, difficulty=1.0):
-        start = super().start(key, stage, speed_progress, start_gate, difficulty)
-        race = start.race
-        row = self.table.at(race.episode_stage)
-        dyn, wind_mean = at_limits(race.dyn, race.wind_mean, row.dynamics_noise, row.wind_max_mps)
-        # Dynamics and wind do not enter the first observation, so it stays as drawn.
-        return start.replace(race=race.replace(dyn=dyn, wind_mean=wind_mean))
-
-
 @functools.lru_cache(maxsize=8)
 def make_eval_env(course: EvalCourse = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
                   drone: DroneParams = DroneParams()) -> RacingEnv:
     """The evaluation env: one stage, one episode per env (the rollout freezes finished ones)."""
     course = resolve_course(course)
-    env_class = MaxRandomizationEnv if course == "random_max" else RacingEnv
     track = course if isinstance(course, Track) else None
-    # The benchmark's episodes are harness 1.0's, number for number (`envs.draws`).
-    return env_class(stages=(course_stage(course),), action_mode=action_mode,
-                     max_episode_steps=max_steps, drone=drone, track=track, draws="harness_1_0")
+    # The benchmark's episodes are harness 1.0's, number for number (`envs.draws`). "random_max"
+    # is "random" with every start at the stage's limits (`envs.env.at_limits`): the same courses,
+    # starts and directions, the multipliers and the mean wind pushed to the ends of their ranges.
+    return RacingEnv(stages=(course_stage(course),), action_mode=action_mode, max_episode_steps=max_steps,
+                     drone=drone, track=track, draws="harness_1_0",
+                     limits_fraction=1.0 if course == "random_max" else 0.0)
 
 
 def harness_hash(course: EvalCourse = "track_alpha", max_steps: int = MAX_STEPS, action_mode: str = "ctbr",
