@@ -39,14 +39,15 @@ def soup(ingredients: list[tuple[str, float]]):
     import jax
     from icarus_jax.checkpoint import CheckpointError
     from icarus_jax.config import TrainConfig
-    from icarus_jax.train.policy import POLICY_PARAMS, load_policy
+    from icarus_jax.train.policy import NETWORK_FIELDS, POLICY_PARAMS, load_policy
     from icarus_jax.runfiles import file_digest
 
     if not ingredients:
         raise CliError("name at least one policy")
     total = sum(w for _, w in ingredients)
+    weights = [w / total for _, w in ingredients]
     loaded, provenance, first = [], [], None
-    for path, weight in ingredients:
+    for (path, _), weight in zip(ingredients, weights):
         try:
             _, params, meta = load_policy(path)
         except CheckpointError as err:
@@ -54,14 +55,13 @@ def soup(ingredients: list[tuple[str, float]]):
         config = TrainConfig.from_json(meta["config"])
         if first is None:
             first = (path, config)
-        for field in ("hidden", "action_mode"):
+        for field in NETWORK_FIELDS:
             if getattr(config, field) != getattr(first[1], field):
                 raise CliError(f"{path}: {field}={getattr(config, field)!r}, but {first[0]} has "
                                f"{field}={getattr(first[1], field)!r}: a soup needs one network")
         loaded.append(params)
-        provenance.append({"policy": str(path), "weight": weight / total,
+        provenance.append({"policy": str(path), "weight": weight,
                            "params_sha256": file_digest(Path(meta["directory"]) / POLICY_PARAMS)[1]})
-    weights = [w / total for _, w in ingredients]
     mean = jax.tree_util.tree_map(lambda *xs: sum(w * x for w, x in zip(weights, xs)), *loaded)
     return mean, first[1], provenance
 

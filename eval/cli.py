@@ -68,8 +68,8 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CliError("give exactly one of RUN_OR_CHECKPOINT, --pilot scripted or --pretrained")
     if args.episodes is not None and args.episodes < 1:
         raise CliError(f"--episodes {args.episodes}: must be >= 1")
+    episodes = 100 if args.episodes is None else args.episodes
     if args.seed_base is not None:
-        episodes = 100 if args.episodes is None else args.episodes
         if not 0 <= args.seed_base <= 2**32 - 1 - episodes:
             raise CliError(f"--seed-base {args.seed_base}: must be in [0, {2**32 - 1 - episodes}] "
                            f"(seeds are uint32, {episodes} episodes)")
@@ -90,7 +90,6 @@ def _check_args(args: argparse.Namespace) -> None:
         if ext == ".mp4" and not (importlib.util.find_spec("imageio_ffmpeg") or importlib.util.find_spec("av")):
             raise CliError(f"--video {args.video}: writing MP4 needs imageio-ffmpeg "
                            "(pip install imageio-ffmpeg), or use a .gif path")
-    episodes = 100 if args.episodes is None else args.episodes
     if args.video_episode is not None and not 0 <= args.video_episode < episodes:
         raise CliError(f"--video-episode {args.video_episode}: must be in [0, {episodes - 1}]")
     if args.trajectories is not None and not args.trajectories.endswith(".npz"):

@@ -25,6 +25,9 @@ from icarus_jax.train.networks import DeterministicPolicy, Networks, Params, mak
 
 POLICY_PARAMS = "policy.msgpack"
 POLICY_META = "policy.json"
+# What makes two policies' parameters mean the same thing: the network's widths and what its
+# outputs command. `--init` and bench/soup.py refuse policies that differ in either.
+NETWORK_FIELDS = ("hidden", "action_mode")
 PRETRAINED_DIR = Path(icarus_jax.__file__).parent / "pretrained"
 
 
@@ -177,7 +180,7 @@ def initial_params(config: TrainConfig) -> Params | None:
         return None
     from icarus_jax.errors import ConfigError
     params, source = _init_source(config.init)
-    for name in ("hidden", "action_mode"):
+    for name in NETWORK_FIELDS:
         theirs, ours = source.get(name), getattr(config, name)
         theirs = tuple(theirs) if isinstance(theirs, list) else theirs
         if theirs != ours:
