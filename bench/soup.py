@@ -21,10 +21,13 @@ first that meets the floors is taken whatever its lap). Every step's scores go i
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 from icarus_jax.errors import CliError, OneLineParser, run_cli
+from icarus_jax.eval.cli import check_seed_base
 
 PROG = "python -m bench.soup"
 
@@ -49,19 +52,29 @@ def weighted_mean(params: list, weights: list[float]):
     return jax.tree_util.tree_map(lambda *xs: sum(w * x for w, x in zip(weights, xs)), *params)
 
 
-def soup(ingredients: list[tuple[str, float]]):
-    """(params, config, provenance) of the weighted mean of the policies at `ingredients`' paths."""
+@dataclasses.dataclass(frozen=True)
+class Ingredients:
+    """Policies read once: their parameter trees, the first one's config, and per policy its path
+    and parameter checksum."""
+    params: list
+    config: Any
+    provenance: list[dict]
+
+    def only(self, indices: list[int]) -> "Ingredients":
+        return Ingredients([self.params[i] for i in indices], self.config, [self.provenance[i] for i in indices])
+
+
+def load_ingredients(paths: list[str]) -> Ingredients:
+    """The policies at `paths`, refused unless they share one network (`NETWORK_FIELDS`)."""
     from icarus_jax.checkpoint import CheckpointError
     from icarus_jax.config import TrainConfig
     from icarus_jax.train.policy import NETWORK_FIELDS, POLICY_PARAMS, load_policy
     from icarus_jax.runfiles import file_digest
 
-    if not ingredients:
+    if not paths:
         raise CliError("name at least one policy")
-    total = sum(w for _, w in ingredients)
-    weights = [w / total for _, w in ingredients]
     loaded, provenance, first = [], [], None
-    for (path, _), weight in zip(ingredients, weights):
+    for path in paths:
         try:
             _, params, meta = load_policy(path)
         except CheckpointError as err:
@@ -74,16 +87,32 @@ def soup(ingredients: list[tuple[str, float]]):
                 raise CliError(f"{path}: {field}={getattr(config, field)!r}, but {first[0]} has "
                                f"{field}={getattr(first[1], field)!r}: a soup needs one network")
         loaded.append(params)
-        provenance.append({"policy": str(path), "weight": weight,
+        provenance.append({"policy": str(path),
                            "params_sha256": file_digest(Path(meta["directory"]) / POLICY_PARAMS)[1]})
-    return weighted_mean(loaded, weights), first[1], provenance
+    return Ingredients(loaded, first[1], provenance)
+
+
+def mean_of(ingredients: Ingredients, weights: list[float]):
+    """(params, provenance) of the ingredients' weighted mean; the weights are normalized."""
+    total = sum(weights)
+    weights = [w / total for w in weights]
+    return (weighted_mean(ingredients.params, weights),
+            [dict(row, weight=w) for row, w in zip(ingredients.provenance, weights)])
+
+
+def soup(ingredients: list[tuple[str, float]]):
+    """(params, config, provenance) of the weighted mean of the policies at `ingredients`' paths."""
+    loaded = load_ingredients([p for p, _ in ingredients])
+    mean, provenance = mean_of(loaded, [w for _, w in ingredients])
+    return mean, loaded.config, provenance
 
 
 Scores = dict  # {"random": completion, "random_max": completion, "lap": mean lap on random, s}
 
 
-def greedy_choice(n: int, score, min_random: float, min_random_max: float) -> tuple[list[int], list[dict]]:
-    """Indices of the ingredients a greedy soup keeps, and its log (one row per mean flown).
+def greedy_choice(n: int, score, min_random: float, min_random_max: float) -> tuple[list[int], Scores, list[dict]]:
+    """Indices of the ingredients a greedy soup keeps, their mean's scores, and the log (one row
+    per mean flown).
 
     `score(indices)` flies the uniform mean of those ingredients and returns Scores. Ingredients go
     in order of their own `random_max` completion (a stable sort: ties keep their given order); each
@@ -102,24 +131,22 @@ def greedy_choice(n: int, score, min_random: float, min_random_max: float) -> tu
         log.append({"policies": chosen + [i], "scores": s, "kept": keep})
         if keep:
             chosen, best = chosen + [i], s
-    return chosen, log
+    return chosen, best, log
 
 
-def _selection_scorer(paths: list[str], episodes: int, seed_base: int):
-    """score(indices) for `greedy_choice`: the uniform mean of those policies on the selection sets."""
+def _selection_scorer(loaded: Ingredients, episodes: int, seed_base: int):
+    """score(indices) for `greedy_choice`: the uniform mean of those of `load_ingredients`' policies
+    on the selection sets."""
     from icarus_jax.eval.rollout import evaluate
-    from icarus_jax.train.policy import load_policy
+    from icarus_jax.train.networks import DeterministicPolicy
+    from icarus_jax.train.policy import modules_for
 
-    fn = None
-    params = []
-    for path in paths:
-        f, p, _ = load_policy(path)
-        fn = fn or f
-        params.append(p)
+    params, paths = loaded.params, [row["policy"] for row in loaded.provenance]
+    fn, action_mode = DeterministicPolicy(modules_for(loaded.config)), loaded.config.action_mode
 
     def score(indices) -> Scores:
         mean = weighted_mean([params[i] for i in indices], [1 / len(indices)] * len(indices))
-        k = {c: evaluate(fn, mean, episodes=episodes, course=c, seed_base=seed_base).kpis
+        k = {c: evaluate(fn, mean, episodes=episodes, course=c, seed_base=seed_base, action_mode=action_mode).kpis
              for c in ("random", "random_max")}
         row = {"random": k["random"]["completion_rate"], "random_max": k["random_max"]["completion_rate"],
                "lap": k["random"]["mean_lap_time_s"]}
@@ -135,9 +162,7 @@ def _check_greedy_args(args) -> None:
             raise CliError(f"{flag} {value}: must be in [0, 1] (a completion rate)")
     if not 1 <= args.episodes <= 10_000:
         raise CliError(f"--episodes {args.episodes}: must be in [1, 10000]")
-    if not 0 <= args.seed_base <= 2**32 - 1 - args.episodes:
-        raise CliError(f"--seed-base {args.seed_base}: must be in [0, {2**32 - 1 - args.episodes}] "
-                       f"(seeds are uint32, {args.episodes} episodes)")
+    check_seed_base(args.seed_base, args.episodes)
 
 
 def _run(args) -> int:
@@ -153,23 +178,22 @@ def _run(args) -> int:
     configure(gl=False)
     from icarus_jax.train.policy import save_policy
 
-    extra = {}
+    loaded = load_ingredients([p for p, _ in ingredients])
+    weights, extra = [w for _, w in ingredients], {}
     if args.greedy:
-        soup(ingredients)  # one network, every policy readable: checked before anything is flown
-        paths = [p for p, _ in ingredients]
-        print(f"greedy soup: {len(paths)} policies, {args.episodes} random and random_max courses "
+        print(f"greedy soup: {len(ingredients)} policies, {args.episodes} random and random_max courses "
               f"from seed {args.seed_base}", flush=True)
-        chosen, log = greedy_choice(len(paths), _selection_scorer(paths, args.episodes, args.seed_base),
-                                    args.min_random, args.min_random_max)
-        ingredients = [ingredients[i] for i in chosen]
+        chosen, final, log = greedy_choice(len(ingredients), _selection_scorer(loaded, args.episodes, args.seed_base),
+                                           args.min_random, args.min_random_max)
+        paths = [row["policy"] for row in loaded.provenance]
         extra["greedy"] = {"episodes": args.episodes, "seed_base": args.seed_base,
                            "min_random": args.min_random, "min_random_max": args.min_random_max,
                            "log": [dict(row, policies=[paths[i] for i in row["policies"]]) for row in log]}
-        final = next(row["scores"] for row in reversed(log) if row["policies"] == chosen)
         print(f"kept {len(chosen)} of {len(paths)}: random {final['random']:.3f}, random_max "
               f"{final['random_max']:.3f}, mean lap {final['lap']:.3f} s", flush=True)
-    params, config, provenance = soup(ingredients)
-    save_policy(out, params, config, {"soup": provenance, **extra})
+        loaded, weights = loaded.only(chosen), [1.0] * len(chosen)
+    params, provenance = mean_of(loaded, weights)
+    save_policy(out, params, loaded.config, {"soup": provenance, **extra})
     for row in provenance:
         print(f"{row['weight']:.4f}  {row['policy']}")
     print(f"wrote {out}")

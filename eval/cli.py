@@ -62,6 +62,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_seed_base(seed_base: int, episodes: int) -> None:
+    """CliError unless episodes seed_base + i, i < episodes, are all uint32 seeds."""
+    if not 0 <= seed_base <= 2**32 - 1 - episodes:
+        raise CliError(f"--seed-base {seed_base}: must be in [0, {2**32 - 1 - episodes}] "
+                       f"(seeds are uint32, {episodes} episodes)")
+
+
 def _check_args(args: argparse.Namespace) -> None:
     sources = [args.target is not None, args.pilot is not None, args.pretrained]
     if sum(sources) != 1:
@@ -70,9 +77,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CliError(f"--episodes {args.episodes}: must be >= 1")
     episodes = 100 if args.episodes is None else args.episodes
     if args.seed_base is not None:
-        if not 0 <= args.seed_base <= 2**32 - 1 - episodes:
-            raise CliError(f"--seed-base {args.seed_base}: must be in [0, {2**32 - 1 - episodes}] "
-                           f"(seeds are uint32, {episodes} episodes)")
+        check_seed_base(args.seed_base, episodes)
     if args.track is not None and args.course != "track_alpha":
         raise CliError(f"--track and --course {args.course}: give one course")
     if args.laps is not None and args.track is None:

@@ -85,10 +85,10 @@ def _fake_scorer(table, asked):
 def test_a_greedy_soup_takes_policies_by_random_max_and_keeps_those_that_shorten_the_lap():
     from bench.soup import greedy_choice
     asked = []
-    chosen, log = greedy_choice(4, _fake_scorer({**_ALONE, **_MEANS}, asked), **_FLOORS)
+    chosen, best, log = greedy_choice(4, _fake_scorer({**_ALONE, **_MEANS}, asked), **_FLOORS)
     # Order by random_max: 1 and 2 tie at 0.98 (given order), then 3, then 0.
     assert asked == [(0,), (1,), (2,), (3,), (1, 2), (1, 2, 3), (1, 2, 0)]
-    assert chosen == [1, 2, 0]
+    assert chosen == [1, 2, 0] and best == _MEANS[(1, 2, 0)]
     assert [row["kept"] for row in log[4:]] == [True, False, True]
     # A first policy under the floors is replaced by the first mean that meets them, lap or not.
     table = {(0,): dict(random=0.990, random_max=0.960, lap=3.40), (1,): dict(random=0.990, random_max=0.950, lap=3.30),
@@ -105,8 +105,8 @@ def test_the_greedy_cli_writes_the_mean_of_the_chosen_policies_and_its_log(tmp_p
     paths = [str(tmp_path / f"p{i}") for i in range(4)]
     seen = {}
 
-    def scorer(ps, episodes, seed_base):
-        seen.update(paths=ps, episodes=episodes, seed_base=seed_base)
+    def scorer(loaded, episodes, seed_base):
+        seen.update(paths=[row["policy"] for row in loaded.provenance], episodes=episodes, seed_base=seed_base)
         return _fake_scorer({**_ALONE, **_MEANS}, [])
     monkeypatch.setattr(bench.soup, "_selection_scorer", scorer)
     assert main([str(tmp_path / "out"), "--greedy", "--episodes", "50", *paths]) == 0
