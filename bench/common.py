@@ -35,6 +35,25 @@ def apply_threefry(args) -> None:
         install_hashless_threefry()
 
 
+def add_optimizer_flag(parser) -> None:
+    """`--optimizer`: the training step's clip and Adam on the raveled parameters, as the
+    commands run them, or one array per parameter (`make_optimizer(flat=False)`), to compare."""
+    parser.add_argument("--optimizer", choices=("flat", "per-array"), default="flat",
+                        help="the optimizer's layout: the commands' flat one, or one array per parameter")
+
+
+def apply_optimizer(args) -> None:
+    """Build every training program of this process with `args.optimizer`'s layout (before any
+    is built): the step and the initial state both take the optimizer from `make_optimizer`."""
+    if args.optimizer == "per-array":
+        import functools
+
+        from icarus_jax.runtime import import_mjx_quietly
+        import_mjx_quietly()  # as the benches' own imports do, before the step's imports pull it in
+        from icarus_jax.train import step
+        step.make_optimizer = functools.partial(step.make_optimizer, flat=False)
+
+
 def install_hashless_threefry() -> None:
     """Lower threefry2x32 on the CPU as one add and one xor per word instead of its 20 rounds:
     every random draw site keeps its shape and data flow, without the hash's work."""

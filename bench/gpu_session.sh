@@ -3,13 +3,15 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
 # packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
 #   (e.g. reliability:ten:--seeds,10; HELDOUT=N episodes, 0 for none; CADENCE=K adds the grade best/ would have had with an evaluation every K iterations); and run:NAME:FLAGS, one
 #   training command with FLAGS, timed launch to exit; and trainx:NAME:XLAFLAGS, the default preset's
-#   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process). Every run or sweep NAME
+#   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process); trainarg:NAME:ARGS and
+#   profilearg:NAME:ARGS, that throughput and the profile with the benches' own flags ARGS (e.g.
+#   trainarg:perarray:--optimizer,per-array). Every run or sweep NAME
 #   of this invocation comes back as one NAME.tgz (its best/ and policy/ folders, metrics, results, config,
 #   evaluations; no checkpoints), the logs and tables as logs.tgz: a call brings back only a few files (8 on
 #   2026-12-23), and a warm machine keeps earlier calls' runs in $WORK. SKIP_INSTALL=1 uses the installed
@@ -47,6 +49,12 @@ for part in $parts; do case $part in
   train) TMO=240 run train python3 -m bench.train_throughput --envs 8192 32768 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train.json";;
   trainx:*) name=${part#trainx:}; flags=${name#*:}; name=${name%%:*}  # the default preset's throughput with XLA_FLAGS=FLAGS
     XLA_FLAGS="$flags" TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train_$name.json";;
+  trainarg:*) name=${part#trainarg:}; flags=${name#*:}; name=${name%%:*}  # the same with the bench's own flags, e.g. --optimizer,per-array
+    TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 ${flags//,/ } --json "$R/train_$name.json";;
+  profilearg:*) name=${part#profilearg:}; flags=${name#*:}; name=${name%%:*}  # the profile with the bench's own flags
+    TMO=150 run "profile_$name" python3 -m bench.profile_step --envs 8192 --env-step ${flags//,/ } --json "$R/profile_$name.json";;
+  importtime) TMO=60 run importtime python3 -X importtime -c "import icarus_jax.train.cli, icarus_jax.train.loop, jax; jax.devices()"  # the modules' cumulative import times
+    sort -t'|' -k2 -n -r "$R/importtime.log" | head -30 > "$R/importtime.top"; cat "$R/importtime.top";;
   brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;
   startup) TMO=150 run startup python3 -m bench.startup --preset default --runs cold warm --json "$R/startup.json";;
   compile) TMO=200 run compile python3 -m bench.compile_parts --json "$R/compile_parts.json";;

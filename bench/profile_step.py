@@ -43,7 +43,7 @@ import statistics
 import time
 from typing import Any, Callable
 
-from bench.common import add_threefry_flag, apply_threefry, device_info, print_table, write_json
+from bench.common import add_optimizer_flag, add_threefry_flag, apply_optimizer, apply_threefry, device_info, print_table, write_json
 
 
 def _args() -> argparse.Namespace:
@@ -62,9 +62,11 @@ def _args() -> argparse.Namespace:
     p.add_argument("--trace", metavar="DIR", help="write a jax.profiler trace of one fused chunk (TensorBoard)")
     p.add_argument("--xla-dump", metavar="DIR", help="dump the fused chunk's HLO (XLA_FLAGS=--xla_dump_to)")
     add_threefry_flag(p)
+    add_optimizer_flag(p)
     p.add_argument("--json", default=None)
     args = p.parse_args()
     apply_threefry(args)
+    apply_optimizer(args)
     return args
 
 
@@ -103,6 +105,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
     import optax
+    from jax.flatten_util import ravel_pytree
 
     from icarus_jax.config import PRESETS
     from icarus_jax.envs.curriculum import update_curriculum
@@ -110,7 +113,7 @@ def main() -> None:
     from icarus_jax.train.gae import compute_gae
     from icarus_jax.train.loop import env_for
     from icarus_jax.train.losses import Batch, ppo_loss
-    from icarus_jax.train.networks import sample_action
+    from icarus_jax.train.networks import project_log_std, sample_action
     from icarus_jax.train.step import batch_env, build, init_train_state, make_train_chunk, unalias
 
     base = PRESETS[args.preset]
@@ -211,7 +214,8 @@ def main() -> None:
                 p, nets, mb, clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
                 normalize_advantage=cfg.normalize_advantage)
             updates, o = optimizer.update(grads, o, p)
-            return (optax.apply_updates(p, updates), o), (parts, optax.global_norm(grads))
+            norm = jnp.linalg.norm(ravel_pytree(grads)[0])
+            return (project_log_std(optax.apply_updates(p, updates)), o), (parts, norm)
 
         (params, opt_state), losses = jax.lax.scan(sgd_step, (params, opt_state), shuffled)
         return (params, opt_state, key, batch), losses

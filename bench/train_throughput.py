@@ -15,7 +15,7 @@ import time
 
 import jax
 
-from bench.common import add_threefry_flag, apply_threefry, device_info, peak_memory_bytes, print_table, time_call, write_json
+from bench.common import add_optimizer_flag, add_threefry_flag, apply_optimizer, apply_threefry, device_info, peak_memory_bytes, print_table, time_call, write_json
 from icarus_jax.config import PRESETS
 from icarus_jax.train.loop import env_for
 from icarus_jax.train.step import init_train_state, make_train_chunk
@@ -56,9 +56,11 @@ def main() -> None:
     p.add_argument("--chunk", type=int, default=2, help="iterations per compiled call")
     p.add_argument("--repeats", type=int, default=3)
     add_threefry_flag(p)
+    add_optimizer_flag(p)
     p.add_argument("--json", default=None)
     args = p.parse_args()
     apply_threefry(args)
+    apply_optimizer(args)
     info = device_info()
     rows = [measure(n, args) for n in args.envs]
     print(f"training throughput on {info['device']} ({info['backend']}), jax {info['jax']}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,13 +15,15 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
+from jax.flatten_util import ravel_pytree
 
 from icarus_jax.checkpoint import CheckpointError, TrainCheckpointer
 from icarus_jax.train.policy import load_policy
 from icarus_jax.config import PRESETS
 from icarus_jax.train.loop import TrainingDiverged, env_for, train
-from icarus_jax.train.step import init_train_state
+from icarus_jax.train.step import init_train_state, make_optimizer
 
 # Small enough to compile and run in seconds on a 2-core CPU; 2 iterations per chunk.
 RESUME_CFG = dataclasses.replace(PRESETS["smoke"], num_envs=16, unroll_length=8, num_minibatches=2,
@@ -37,26 +40,62 @@ def _params(run_dir: Path):
     return ts, it
 
 
-def test_resume_is_exact(tmp_path):
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory) -> Path:
+    """A run of 4 iterations without a stop: what every resumed run must equal."""
+    run = tmp_path_factory.mktemp("full") / "run"
+    train(dataclasses.replace(RESUME_CFG, total_steps=4 * RESUME_CFG.steps_per_iteration), run, show_progress=False)
+    return run
+
+
+def _half_run(run: Path) -> None:
+    """A run of 4 iterations stopped after 2: the config says 4 iterations, the stop is
+    simulated by a run that only had 2 to do, whose config is then extended."""
     steps = RESUME_CFG.steps_per_iteration
-    # One run of 4 iterations...
-    full = dataclasses.replace(RESUME_CFG, total_steps=4 * steps)
-    train(full, tmp_path / "full", show_progress=False)
-    # ...and one of 4 iterations stopped after 2, then resumed: the config says 4 iterations, the
-    # stop is simulated by a run that only had 2 to do, whose config is then extended.
-    half = dataclasses.replace(RESUME_CFG, total_steps=2 * steps)
-    train(half, tmp_path / "half", show_progress=False)
-    cfg_path = tmp_path / "half" / "config.json"
-    cfg_path.write_text(json.dumps(full.to_json()))
-    train(full, tmp_path / "half", resume=True, show_progress=False)
-    a, it_a = _params(tmp_path / "full")
-    b, it_b = _params(tmp_path / "half")
+    train(dataclasses.replace(RESUME_CFG, total_steps=2 * steps), run, show_progress=False)
+    (run / "config.json").write_text(json.dumps(dataclasses.replace(RESUME_CFG, total_steps=4 * steps).to_json()))
+
+
+def _assert_same_run(a_dir: Path, b_dir: Path) -> None:
+    a, it_a = _params(a_dir)
+    b, it_b = _params(b_dir)
     assert it_a == it_b == 4
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_resume_is_exact(tmp_path, full_run):
+    _half_run(tmp_path / "half")
+    full = dataclasses.replace(RESUME_CFG, total_steps=4 * RESUME_CFG.steps_per_iteration)
+    train(full, tmp_path / "half", resume=True, show_progress=False)
+    _assert_same_run(full_run, tmp_path / "half")
     # metrics of the resumed run continue the iteration count without gaps
     its = [json.loads(line)["iteration"] for line in (tmp_path / "half" / "metrics.jsonl").read_text().splitlines()]
     assert its == [1, 2, 3, 4]
+
+
+def test_resume_of_a_per_array_optimizer_checkpoint_is_exact(tmp_path, full_run):
+    """A checkpoint whose Adam moments are one array per parameter (the optimizer state that
+    `make_optimizer(flat=False)` keeps, as older runs saved it) resumes to the same run."""
+    run = tmp_path / "half"
+    _half_run(run)
+    ts, it = _params(run)
+    unravel = ravel_pytree(ts.params)[1]
+    per_array = make_optimizer(RESUME_CFG, flat=False).init(ts.params)
+    adam = per_array[1][0]
+    flat_adam = ts.opt_state[1][0]
+    assert isinstance(adam, optax.ScaleByAdamState) and flat_adam.mu.ndim == 1
+    old_form = ts.replace(opt_state=(per_array[0], (adam._replace(count=flat_adam.count, mu=unravel(flat_adam.mu),
+                                                                  nu=unravel(flat_adam.nu)),) + per_array[1][1:]))
+    shutil.rmtree(run / "checkpoints" / str(it))
+    ckpt = TrainCheckpointer(run)
+    ckpt.save(it, old_form)
+    ckpt.close()
+    with pytest.raises(CheckpointError):  # not readable as the flat form...
+        _params(run)
+    train(dataclasses.replace(RESUME_CFG, total_steps=4 * RESUME_CFG.steps_per_iteration), run, resume=True,
+          show_progress=False)
+    _assert_same_run(full_run, run)  # ...but resumed exactly
 
 
 def test_diverged_training_stops_and_keeps_last_good_checkpoint(tmp_path):

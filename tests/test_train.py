@@ -17,7 +17,7 @@ from icarus_jax.envs import StageConfig, make_env
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
 from icarus_jax.train.networks import LOG_STD_MAX, LOG_STD_MIN, Params, project_log_std, squashed_log_prob
-from icarus_jax.train.step import init_sweep_state, init_train_state, make_train_chunk
+from icarus_jax.train.step import flat_opt_state, init_sweep_state, init_train_state, make_optimizer, make_train_chunk
 
 
 # -- GAE ----------------------------------------------------------------------------------------
@@ -112,6 +112,35 @@ def test_the_log_std_is_held_inside_its_bounds_where_it_has_a_gradient():
         assert float(jax.grad(loss)(jnp.array([raw]), raw)[0]) == pytest.approx(grad, abs=1e-6)
     out = project_log_std(Params(policy={}, value={}, log_std=jnp.array([0.4, -0.2, -7.0])))
     np.testing.assert_array_equal(np.asarray(out.log_std), np.array([LOG_STD_MAX, -0.2, LOG_STD_MIN], np.float32))
+
+
+def test_the_optimizer_is_clip_then_adam_by_hand_in_either_layout():
+    """Both layouts of `make_optimizer` take the steps of clipping by the global norm, then
+    Adam, written out here in numpy; the flat one's state is the per-array one's, raveled."""
+    cfg = dataclasses.replace(PRESETS["default"], learning_rate=1e-2, max_grad_norm=0.5)
+    params = Params(policy={"w": jnp.ones((2, 3))}, value={"b": jnp.zeros((2,))}, log_std=jnp.full((2,), -0.5))
+    grads = [Params(policy={"w": jnp.full((2, 3), 0.3 * k - 0.4)}, value={"b": jnp.array([0.1 * k, -0.2])},
+                    log_std=jnp.array([0.05, 0.02 * k])) for k in range(1, 4)]
+    b1, b2, eps, lr = 0.9, 0.999, 1e-5, 1e-2
+    m = v = np.zeros(10)
+    expected = []
+    for t, g in enumerate(grads, start=1):
+        flat = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+        flat = flat * min(1.0, 0.5 / np.linalg.norm(flat))
+        m, v = b1 * m + (1 - b1) * flat, b2 * v + (1 - b2) * flat ** 2
+        expected.append(-lr * (m / (1 - b1 ** t)) / (np.sqrt(v / (1 - b2 ** t)) + eps))
+    states = {}
+    for layout in (True, False):
+        opt = make_optimizer(cfg, flat=layout)
+        state = opt.init(params)
+        for g, want in zip(grads, expected):
+            updates, state = opt.update(g, state, params)
+            got = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(updates)])
+            np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-9)
+        states[layout] = state
+    for x, y in zip(jax.tree_util.tree_leaves(flat_opt_state(states[False])), jax.tree_util.tree_leaves(states[True])):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6)
+    assert states[True][1][0].mu.shape == (10,)  # one vector, not one array per parameter
 
 
 def test_squashed_log_prob_matches_numerical_density():

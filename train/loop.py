@@ -16,7 +16,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from icarus_jax.checkpoint import NoCheckpoint, TrainCheckpointer
+from icarus_jax.checkpoint import CheckpointIncompatible, NoCheckpoint, TrainCheckpointer
 from icarus_jax.config import (
     OVERRIDE_HISTORY, RESUME_FIXED, RESUME_OVERRIDABLE, TrainConfig, config_hash, split_run_config)
 from icarus_jax.envs.env import RacingEnv, make_env
@@ -31,7 +31,7 @@ from icarus_jax.train.evaluator import PeriodicEvaluator
 from icarus_jax.train.policy import initial_params, save_policy
 from icarus_jax.train.hooks import Callback, chunk_metrics, close_all, eval_document, standard_callbacks
 from icarus_jax.train.step import (
-    TrainState, init_program, make_mesh, make_train_chunk, shard_train_state, unalias)
+    TrainState, flat_opt_state, init_program, make_mesh, make_optimizer, make_train_chunk, shard_train_state, unalias)
 
 RESULTS_VERSION = "1.0"
 # The periodic evaluator compiles in a thread, never inside the loop: beside the training step's
@@ -179,13 +179,30 @@ def open_run(config: TrainConfig, run_dir: Path, resume: bool, overrides: dict[s
     return config, [], {}
 
 
+def restore_train_state(checkpointer: TrainCheckpointer, ts: TrainState, config: TrainConfig,
+                        iteration: int | None = None) -> tuple[TrainState, int]:
+    """(state, iteration) of the newest intact checkpoint (or `iteration`), shaped like `ts`. A
+    checkpoint whose optimizer state is per parameter array (`make_optimizer(flat=False)`, as
+    runs were written before the optimizer raveled the parameters) is read in that shape and
+    raveled, so such a run resumes exactly where it stopped."""
+    try:
+        return checkpointer.restore(ts, iteration, set_aside_broken=True)
+    except CheckpointIncompatible as err:
+        per_array = ts.replace(opt_state=make_optimizer(config, flat=False).init(ts.params))
+        try:
+            old, it = checkpointer.restore(per_array, iteration, set_aside_broken=True)
+        except CheckpointIncompatible:
+            raise err from None
+        return old.replace(opt_state=flat_opt_state(old.opt_state)), it
+
+
 def resume_state(checkpointer: TrainCheckpointer, ts: TrainState, config: TrainConfig, run_dir: Path,
                  history: list, changes: dict, overrides: dict, log: Callable[[str], None],
                  iteration: int | None = None) -> tuple[TrainState, TrainConfig, float]:
     """(state, config, wall offset) of a resumed run: its newest intact checkpoint (or
     `iteration`), the overrides applied and recorded, metrics.jsonl rewound to the checkpoint."""
     try:
-        ts, it = checkpointer.restore(ts, iteration, set_aside_broken=True)
+        ts, it = restore_train_state(checkpointer, ts, config, iteration)
     except NoCheckpoint:
         it = 0
         log(f"no checkpoint in {run_dir} yet: starting from iteration 0")

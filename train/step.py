@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 from brax.envs.base import State
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -64,17 +65,28 @@ class Transition:
     terms: dict
 
 
-# optax renamed global_norm to tree.norm; support the versions of jax 0.10 and of newer images.
-_global_norm = optax.tree.norm if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm
-
-
-def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+def make_optimizer(config: TrainConfig, flat: bool = True) -> optax.GradientTransformation:
+    """Gradient clipping by global norm, then Adam. `flat` runs both on the parameters raveled
+    into one vector (the same arithmetic): a gradient step is then about a third fewer programs
+    on the device than one per parameter array (the minibatch loop's body, 155 -> 100
+    operations on the CPU), which is what a GPU's update of small networks waits on. `flat=False`
+    is the per-array form, whose optimizer state older checkpoints hold (`flat_opt_state`)."""
     if config.lr_schedule == "linear":
         updates = config.num_iterations * config.update_epochs * config.num_minibatches
         lr = optax.linear_schedule(config.learning_rate, 0.0, max(updates, 1))
     else:
         lr = config.learning_rate
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
+    chain = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
+    return optax.flatten(chain) if flat else chain
+
+
+def flat_opt_state(tree_state: optax.OptState) -> optax.OptState:
+    """`make_optimizer(config, flat=False)`'s state as `make_optimizer(config)`'s: every
+    per-parameter tree in it (Adam's moments) raveled the way the flat optimizer ravels the
+    parameters. The same optimizer, so training goes on exactly as it would have."""
+    is_params = lambda x: isinstance(x, Params)  # noqa: E731
+    leaves, treedef = jax.tree_util.tree_flatten(tree_state, is_leaf=is_params)
+    return jax.tree_util.tree_unflatten(treedef, [ravel_pytree(x)[0] if is_params(x) else x for x in leaves])
 
 
 def build(config: TrainConfig, env: RacingEnv) -> tuple[Networks, optax.GradientTransformation]:
@@ -209,7 +221,8 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
                                         normalize_advantage=config.normalize_advantage)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = project_log_std(optax.apply_updates(params, updates))
-            parts["grad_norm"] = _global_norm(grads)
+            # Of the raveled gradient, as the flat optimizer's clip computes it: one reduction.
+            parts["grad_norm"] = jnp.linalg.norm(ravel_pytree(grads)[0])
             return (params, opt_state), parts
 
         (params, opt_state), parts = jax.lax.scan(sgd_step, (params, opt_state), shuffled)
