@@ -3,7 +3,7 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
 # packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime updateops
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
@@ -53,6 +53,7 @@ for part in $parts; do case $part in
     TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 ${flags//,/ } --json "$R/train_$name.json";;
   profilearg:*) name=${part#profilearg:}; flags=${name#*:}; name=${name%%:*}  # the profile with the bench's own flags
     TMO=150 run "profile_$name" python3 -m bench.profile_step --envs 8192 --env-step ${flags//,/ } --json "$R/profile_$name.json";;
+  updateops) TMO=120 run updateops python3 -m bench.update_ops --json "$R/update_ops.json";;  # the PPO update, flat vs per-array optimizer
   importtime) TMO=60 run importtime python3 -X importtime -c "import icarus_jax.train.cli, icarus_jax.train.loop, jax; jax.devices()"  # the modules' cumulative import times
     sort -t'|' -k2 -n -r "$R/importtime.log" | head -30 > "$R/importtime.top"; cat "$R/importtime.top";;
   brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;

@@ -104,17 +104,15 @@ def main() -> None:
     configure()
     import jax
     import jax.numpy as jnp
-    import optax
-    from jax.flatten_util import ravel_pytree
 
     from icarus_jax.config import PRESETS
     from icarus_jax.envs.curriculum import update_curriculum
     from icarus_jax.envs.drone import DynamicsScale
     from icarus_jax.train.gae import compute_gae
     from icarus_jax.train.loop import env_for
-    from icarus_jax.train.losses import Batch, ppo_loss
-    from icarus_jax.train.networks import project_log_std, sample_action
-    from icarus_jax.train.step import batch_env, build, init_train_state, make_train_chunk, unalias
+    from icarus_jax.train.losses import Batch
+    from icarus_jax.train.networks import sample_action
+    from icarus_jax.train.step import batch_env, build, init_train_state, make_ppo_update, make_train_chunk, unalias
 
     base = PRESETS[args.preset]
     overrides = {k: v for k, v in dict(num_envs=args.envs, unroll_length=args.unroll,
@@ -200,29 +198,13 @@ def main() -> None:
     add("gae", 1, blocking(jax.jit(lambda *xs: compute_gae(*xs, cfg.gamma, cfg.gae_lambda)),
                            reward, value, value, done, truncation))
 
-    # The update exactly as train/step.py runs it: per epoch a permutation, then a scan of
-    # minibatch gradient steps.
-    def sgd_epoch(carry, _):
-        params, opt_state, key, batch = carry
-        key, k_perm = jax.random.split(key)
-        perm = jax.random.permutation(k_perm, n)
-        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), batch)
-
-        def sgd_step(c, mb):
-            p, o = c
-            (_, parts), grads = jax.value_and_grad(ppo_loss, has_aux=True)(
-                p, nets, mb, clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
-                normalize_advantage=cfg.normalize_advantage)
-            updates, o = optimizer.update(grads, o, p)
-            norm = jnp.linalg.norm(ravel_pytree(grads)[0])
-            return (project_log_std(optax.apply_updates(p, updates)), o), (parts, norm)
-
-        (params, opt_state), losses = jax.lax.scan(sgd_step, (params, opt_state), shuffled)
-        return (params, opt_state, key, batch), losses
+    # The update as train/step.py runs it (its own function): per epoch a permutation, then a
+    # scan of minibatch gradient steps.
+    ppo_update = make_ppo_update(cfg, nets, optimizer)
 
     @jax.jit
     def update(params, opt_state, key, batch):
-        return jax.lax.scan(sgd_epoch, (params, opt_state, key, batch), None, length=cfg.update_epochs)[0][:2]
+        return ppo_update(params, opt_state, key, batch)[:2]
 
     flat = obs.reshape(n, -1)
     batch = Batch(obs=flat, u=jax.random.normal(k_u, (n, env.action_size)), log_prob=jax.random.normal(k_r, (n,)),

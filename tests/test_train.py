@@ -143,6 +143,28 @@ def test_the_optimizer_is_clip_then_adam_by_hand_in_either_layout():
     assert states[True][1][0].mu.shape == (10,)  # one vector, not one array per parameter
 
 
+def test_the_flat_optimizer_compiles_a_gradient_step_to_fewer_operations():
+    """What the flat layout is for: the compiled minibatch step has at least one operation fewer
+    per parameter array than the per-array layout's (bench.update_ops counts them)."""
+    from bench.update_ops import counted, loop_body_ops
+    from icarus_jax.train.policy import ACTION_SIZE, OBS_SIZE, networks_for
+    from icarus_jax.train.step import make_ppo_update
+
+    cfg = dataclasses.replace(PRESETS["smoke"], num_envs=8, unroll_length=4, num_minibatches=2, update_epochs=1,
+                              hidden=(8, 8)).validate()
+    nets, params = networks_for(cfg)
+    n = cfg.steps_per_iteration
+    batch = Batch(obs=jnp.ones((n, OBS_SIZE)), u=jnp.zeros((n, ACTION_SIZE)), log_prob=jnp.zeros((n,)),
+                  advantage=jnp.arange(n, dtype=jnp.float32), target=jnp.ones((n,)))
+    ops = {}
+    for flat in (True, False):
+        opt = make_optimizer(cfg, flat=flat)
+        compiled = jax.jit(make_ppo_update(cfg, nets, opt)).lower(
+            params, opt.init(params), jax.random.PRNGKey(0), batch).compile()
+        ops[flat] = counted(loop_body_ops(compiled.as_text()))
+    assert ops[True] <= ops[False] - len(jax.tree_util.tree_leaves(params)), ops
+
+
 def test_squashed_log_prob_matches_numerical_density():
     # a = tanh(u), u ~ N(m, s): P(a < A) = Phi((atanh A - m) / s); differentiate numerically.
     m, s = 0.3, 0.7

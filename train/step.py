@@ -184,32 +184,16 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
-def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState], tuple[TrainState, dict]]:
-    """One PPO iteration as a pure function of the TrainState."""
-    nets, optimizer = build(config, env)
-    train_env = batch_env(config, env)  # not `batch`: train_step's minibatch data is
-    table = curriculum_table(config, env)
-    rule = dict(demotion_threshold=config.demotion_threshold, demotion_patience=config.demotion_patience,
-                ramp_rungs=config.ramp_rungs, ramp_threshold=config.ramp_threshold)
-    n_samples = config.steps_per_iteration
-
-    def rollout_step(carry, _):
-        env_state, params, key = carry
-        key, k_act = jax.random.split(key)
-        obs = env_state.obs
-        action, u, log_prob = sample_action(nets, params, obs, k_act)
-        value = nets.value_fn(params, obs)
-        nxt = train_env.step(env_state, action)
-        tr = Transition(
-            obs=obs, u=u, log_prob=log_prob, value=value, reward=nxt.reward * config.reward_scale,
-            done=nxt.done, final_obs=nxt.info["final_obs"], outcome=nxt.info["outcome"],
-            terms=nxt.metrics)
-        return (nxt, params, key), tr
+def make_ppo_update(config: TrainConfig, nets: Networks, optimizer: optax.GradientTransformation
+                    ) -> Callable[[Params, optax.OptState, jax.Array, Batch], tuple[Params, optax.OptState, dict]]:
+    """One iteration's PPO update: `update_epochs` passes over the batch, each a fresh permutation
+    cut into `num_minibatches` minibatches, one clipped Adam step per minibatch (the log-std held
+    inside its bounds after each). Returns (params, opt_state, the loss parts of every step)."""
 
     def sgd_epoch(carry, _):
         params, opt_state, key, batch = carry
         key, k_perm = jax.random.split(key)
-        perm = jax.random.permutation(k_perm, n_samples)
+        perm = jax.random.permutation(k_perm, batch.advantage.shape[0])
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), batch)
 
@@ -227,6 +211,37 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
 
         (params, opt_state), parts = jax.lax.scan(sgd_step, (params, opt_state), shuffled)
         return (params, opt_state, key, batch), parts
+
+    def update(params: Params, opt_state: optax.OptState, key: jax.Array, batch: Batch):
+        (params, opt_state, _, _), parts = jax.lax.scan(
+            sgd_epoch, (params, opt_state, key, batch), None, length=config.update_epochs)
+        return params, opt_state, parts
+
+    return update
+
+
+def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState], tuple[TrainState, dict]]:
+    """One PPO iteration as a pure function of the TrainState."""
+    nets, optimizer = build(config, env)
+    train_env = batch_env(config, env)  # not `batch`: train_step's minibatch data is
+    table = curriculum_table(config, env)
+    rule = dict(demotion_threshold=config.demotion_threshold, demotion_patience=config.demotion_patience,
+                ramp_rungs=config.ramp_rungs, ramp_threshold=config.ramp_threshold)
+    n_samples = config.steps_per_iteration
+    ppo_update = make_ppo_update(config, nets, optimizer)
+
+    def rollout_step(carry, _):
+        env_state, params, key = carry
+        key, k_act = jax.random.split(key)
+        obs = env_state.obs
+        action, u, log_prob = sample_action(nets, params, obs, k_act)
+        value = nets.value_fn(params, obs)
+        nxt = train_env.step(env_state, action)
+        tr = Transition(
+            obs=obs, u=u, log_prob=log_prob, value=value, reward=nxt.reward * config.reward_scale,
+            done=nxt.done, final_obs=nxt.info["final_obs"], outcome=nxt.info["outcome"],
+            terms=nxt.metrics)
+        return (nxt, params, key), tr
 
     def train_step(ts: TrainState) -> tuple[TrainState, dict]:
         key, k_roll, k_sgd = jax.random.split(ts.key, 3)
@@ -265,8 +280,7 @@ def make_train_step(config: TrainConfig, env: RacingEnv) -> Callable[[TrainState
         flat = lambda x: x.reshape((n_samples,) + x.shape[2:])  # noqa: E731
         batch = Batch(obs=flat(tr.obs), u=flat(tr.u), log_prob=flat(tr.log_prob),
                       advantage=flat(advantages), target=flat(targets))
-        (params, opt_state, _, _), parts = jax.lax.scan(
-            sgd_epoch, (ts.params, ts.opt_state, k_sgd, batch), None, length=config.update_epochs)
+        params, opt_state, parts = ppo_update(ts.params, ts.opt_state, k_sgd, batch)
 
         done = tr.done > 0
         # Episodes of an earlier stage than the iteration's (mixed in, or started before a
