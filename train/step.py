@@ -67,9 +67,10 @@ class Transition:
 
 def make_optimizer(config: TrainConfig, flat: bool = True) -> optax.GradientTransformation:
     """Gradient clipping by global norm, then Adam. `flat` runs both on the parameters raveled
-    into one vector (the same arithmetic): a gradient step is then about a third fewer programs
-    on the device than one per parameter array (the minibatch loop's body, 155 -> 100
-    operations on the CPU), which is what a GPU's update of small networks waits on. `flat=False`
+    into one vector (the same arithmetic): a gradient step then compiles to about a third fewer
+    operations than with one per parameter array (the GPU default's step on the CPU: 100 against
+    164, `python -m bench.update_ops`), and a GPU's update of small networks waits on the
+    launches. Its time on a GPU is not yet measured (BENCHMARKS.md, "Not measured"). `flat=False`
     is the per-array form, whose optimizer state older checkpoints hold (`flat_opt_state`)."""
     if config.lr_schedule == "linear":
         updates = config.num_iterations * config.update_epochs * config.num_minibatches
