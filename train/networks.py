@@ -7,14 +7,18 @@ The policy's log-std is a state-independent parameter. Actions are `tanh(u)` wit
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-LOG_2PI = jnp.log(2.0 * jnp.pi)
+# log(2 pi) rounded to float32, as a Python number: a jnp constant here would start JAX's backend
+# and compile a program at import (0.6 s on a GPU host), and the float32 sums it enters are the same.
+LOG_2PI = float(np.float32(math.log(2.0 * math.pi)))
 # Pre-squash std bounds. A Gaussian entropy bonus keeps growing the std once the squash saturates
 # (seen on a GPU run: std 0.6 -> 1500 in 500M steps), turning the policy into random bang-bang
 # whose mean no longer says what it does; past std 1 more spread only saturates the action.
