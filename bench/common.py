@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -73,6 +74,8 @@ def device_info() -> dict[str, Any]:
     info = {"backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
             "device_count": jax.device_count(), "jax": jax.__version__, "mujoco": mujoco.__version__,
             "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+    if os.environ.get("XLA_FLAGS"):
+        info["xla_flags"] = os.environ["XLA_FLAGS"]
     try:
         import brax
         info["brax"] = brax.__version__

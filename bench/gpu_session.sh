@@ -3,13 +3,15 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
 # packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime updateops
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime updateops overlap xlaflags evalcompile
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
 #   (e.g. reliability:ten:--seeds,10; HELDOUT=N episodes, 0 for none; CADENCE=K adds the grade best/ would have had with an evaluation every K iterations); and run:NAME:FLAGS, one
 #   training command with FLAGS, timed launch to exit; and trainx:NAME:XLAFLAGS, the default preset's
-#   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process); trainarg:NAME:ARGS and
+#   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process; '+' for spaces), and
+#   startupx:NAME:XLAFLAGS, the start-up bench's cold run (STARTUP_RUNS for others) with them and its program list;
+#   compilelog:NAME:MODULES, a short default run with TF_CPP_VMODULE=MODULES ('+' for commas), XLA's timers; trainarg:NAME:ARGS and
 #   profilearg:NAME:ARGS, that throughput and the profile with the benches' own flags ARGS (e.g.
 #   trainarg:perarray:--optimizer,per-array). Every run or sweep NAME
 #   of this invocation comes back as one NAME.tgz (its best/ and policy/ folders, metrics, results, config,
@@ -20,7 +22,9 @@ set -u
 export PYTHONUNBUFFERED=1
 if [ -z "${SKIP_INSTALL:-}" ]; then export PYTHONPATH=$PWD/.site; fi
 if [ -z "${SKIP_INSTALL:-}" ] && [ ! -f .site/.installed.$PPID ]; then  # a second invocation from the same shell reuses it
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl || exit 1
+  # Byte-compiled at install, as pip does for a user: a first import that compiles them would be
+  # counted in the first start-up measured (imports 13.1 s cold against 8.4 s warm on 2026-12-24).
+  python3 -m pip install -q --no-index --no-deps --no-cache-dir --upgrade --target .site .whl/*.whl || exit 1
   python3 -m pip install -q --no-index --no-deps --no-build-isolation --target .site . && touch .site/.installed.$PPID || exit 1
 fi
 # Work outside $OUT (checkpoints and event files would not fit what comes back); after every part
@@ -39,6 +43,7 @@ pack() {
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 | tee "$R/gpu.txt"
 git log -1 --format='commit %H %cd' 2>/dev/null | tee -a "$R/gpu.txt"
+echo "cpus $(nproc)" | tee -a "$R/gpu.txt"
 python3 -c "import jax, mujoco, sys; print(jax.__version__, mujoco.__version__, sys.version)" | tee -a "$R/gpu.txt"
 parts=${*:-env profile train brax startup default}
 t0=$(date +%s)
@@ -47,16 +52,24 @@ for part in $parts; do case $part in
   env) TMO=150 run env python3 -m bench.env_throughput --batch 8192 65536 --steps 50 --repeats 5 --policy --reference --json "$R/env.json";;
   profile) TMO=150 run profile python3 -m bench.profile_step --envs 8192 --env-step --trace "$R/trace" --json "$R/profile.json";;
   train) TMO=240 run train python3 -m bench.train_throughput --envs 8192 32768 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train.json";;
-  trainx:*) name=${part#trainx:}; flags=${name#*:}; name=${name%%:*}  # the default preset's throughput with XLA_FLAGS=FLAGS
-    XLA_FLAGS="$flags" TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train_$name.json";;
+  trainx:*) name=${part#trainx:}; flags=${name#*:}; name=${name%%:*}  # the default preset's throughput with XLA_FLAGS=FLAGS ('+' for spaces)
+    XLA_FLAGS="${flags//+/ }" TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train_$name.json";;
   trainarg:*) name=${part#trainarg:}; flags=${name#*:}; name=${name%%:*}  # the same with the bench's own flags, e.g. --optimizer,per-array
     TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 ${flags//,/ } --json "$R/train_$name.json";;
   profilearg:*) name=${part#profilearg:}; flags=${name#*:}; name=${name%%:*}  # the profile with the bench's own flags
     TMO=150 run "profile_$name" python3 -m bench.profile_step --envs 8192 --env-step ${flags//,/ } --json "$R/profile_$name.json";;
   updateops) TMO=120 run updateops python3 -m bench.update_ops --json "$R/update_ops.json";;  # the PPO update, flat vs per-array optimizer
+  evalcompile) TMO=240 run evalcompile python3 -m bench.eval_compile --repeats 2 --json "$R/eval_compile.json";;  # the evaluator's two rollouts on one thread or two
+  overlap) TMO=150 run overlap python3 -m bench.import_overlap --repeats 4 --json "$R/import_overlap.json";;  # the backend started beside the imports or after
+  xlaflags) TMO=60 run xlaflags env XLA_FLAGS=--help python3 -c "import jax; jax.numpy.zeros(1)";;  # every XLA flag this jaxlib knows
+  compilelog:*) name=${part#compilelog:}; flags=${name#*:}; name=${name%%:*}  # one short run with XLA's compile-phase timers logged
+    TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=${flags//+/,} TMO=150 run "compilelog_$name" python3 -m icarus_jax.train --out "$R/compilelog_$name" --no-progress --total-steps 2621440 --eval-every-chunks 0
+    grep -E "took|Compil" "$R/compilelog_$name.log" | head -200 > "$R/compilelog_$name.top"; tail -40 "$R/compilelog_$name.top";;
   importtime) TMO=60 run importtime python3 -X importtime -c "import icarus_jax.train.cli, icarus_jax.train.loop, jax; jax.devices()"  # the modules' cumulative import times
     sort -t'|' -k2 -n -r "$R/importtime.log" | head -30 > "$R/importtime.top"; cat "$R/importtime.top";;
   brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;
+  startupx:*) name=${part#startupx:}; flags=${name#*:}; name=${name%%:*}  # start-up with XLA_FLAGS=FLAGS ('+' for spaces), cold unless STARTUP_RUNS
+    XLA_FLAGS="${flags//+/ }" TMO=150 run "startup_$name" python3 -m bench.startup --preset default --runs ${STARTUP_RUNS:-cold} --programs --json "$R/startup_$name.json";;
   startup) TMO=150 run startup python3 -m bench.startup --preset default --runs cold warm --json "$R/startup.json";;
   compile) TMO=200 run compile python3 -m bench.compile_parts --json "$R/compile_parts.json";;
   default) TMO=200 run default python3 -m icarus_jax.train --out "$R/default_run" --no-progress;;
