@@ -1,4 +1,4 @@
-"""Shared bits of the benchmarks: timing, device description, table printing, JSON output."""
+"""Shared bits of the benchmarks: timing, fresh-process runs, device description, table printing, JSON output."""
 
 from __future__ import annotations
 
@@ -6,9 +6,11 @@ import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import jax
 
@@ -99,6 +101,22 @@ def time_call(fn: Callable[[], Any], repeats: int,
         fn()
         times.append(clock() - t0)
     return statistics.median(times), times
+
+
+def child_json(code: str, argv: Sequence[str], marker: str, env: dict[str, str]) -> dict[str, Any]:
+    """Run `python -c code *argv` in a fresh process with `env`; the JSON its line starting with
+    `marker` carries (SystemExit with the child's stderr if there is none)."""
+    proc = subprocess.run([sys.executable, "-c", code, *argv], env=env, capture_output=True, text=True)
+    for line in proc.stdout.splitlines():
+        if line.startswith(marker):
+            return json.loads(line[len(marker):])
+    raise SystemExit(f"{' '.join(argv)}: run failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
+
+
+def alternating(run: Callable[[str], dict], modes: Sequence[str], repeats: int) -> list[dict]:
+    """`repeats` rounds of `run(mode)` for every mode in turn, each tagged with its mode: a
+    machine's slow minute falls on all of them."""
+    return [{"mode": mode, **run(mode)} for _ in range(repeats) for mode in modes]
 
 
 def print_table(rows: list[dict[str, Any]], columns: list[str]) -> None:

@@ -4,8 +4,8 @@ after the other, as `PeriodicEvaluator` compiles them, or at once on two threads
     python -m bench.eval_compile --repeats 3
 
 Each run is a fresh `python` process with the compilation cache off: the default preset's
-evaluator (resolved for this backend), each rollout lowered and compiled from the parameters'
-shapes alone as the evaluator does, timed to the last one's end. The two modes alternate; medians
+evaluator (resolved for this backend) compiled from the parameters' shapes alone, timed to the
+last rollout's end; the two-thread runs also time each rollout. The two modes alternate; medians
 are printed. On one GPU host the two took 36.9 s one after the other and the default command's
 first evaluation waited 12 s for them; a gain here is what would give the evaluator two threads.
 """
@@ -13,13 +13,10 @@ first evaluation waited 12 s for them; a gain here is what would give the evalua
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
-import sys
 
-from bench.common import print_table, write_json
+from bench.common import alternating, child_json, print_table, write_json
 
 CHILD = r'''
 import json, sys, time
@@ -36,7 +33,7 @@ params = init_train_state(config, env_for(config)).params
 like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
 import threading
 each = {}
-def compile_one(name):
+def compile_one(name):  # one rollout as the evaluator's own compile does it
     t = time.perf_counter()
     jax.jit(evaluator._rollouts[name]).lower(like, evaluator.seeds).compile()
     each[name] = time.perf_counter() - t
@@ -47,21 +44,16 @@ if sys.argv[1] == "parallel":
         thread.start()
     for thread in threads:
         thread.join()
-else:
-    for name in evaluator._rollouts:
-        compile_one(name)
-print("@@evalcompile " + json.dumps({"mode": sys.argv[1], "compile_s": time.perf_counter() - t0, "each_s": each,
+else:  # the evaluator's own compile, one thread
+    evaluator.compile_async(like)
+    evaluator.wait()
+print("@@evalcompile " + json.dumps({"compile_s": time.perf_counter() - t0, "each_s": each,
                                      "programs": len(evaluator._rollouts), "backend": jax.default_backend()}))
 '''
 
 
 def run_once(mode: str) -> dict:
-    env = dict(os.environ, ICARUS_JAX_NO_COMPILE_CACHE="1")
-    proc = subprocess.run([sys.executable, "-c", CHILD, mode], env=env, capture_output=True, text=True)
-    for line in proc.stdout.splitlines():
-        if line.startswith("@@evalcompile "):
-            return json.loads(line[len("@@evalcompile "):])
-    raise SystemExit(f"{mode} run failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
+    return child_json(CHILD, [mode], "@@evalcompile ", dict(os.environ, ICARUS_JAX_NO_COMPILE_CACHE="1"))
 
 
 def main() -> None:
@@ -69,14 +61,15 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    runs = [run_once(mode) for _ in range(args.repeats) for mode in ("sequential", "parallel")]
+    runs = alternating(run_once, ("sequential", "parallel"), args.repeats)
     rows = []
     for mode in ("sequential", "parallel"):
         mine = [r["compile_s"] for r in runs if r["mode"] == mode]
-        per = {name: statistics.median(r["each_s"][name] for r in runs if r["mode"] == mode) for name in runs[0]["each_s"]}
+        per = [r["each_s"] for r in runs if r["mode"] == mode and r["each_s"]]  # the parallel runs
         rows.append({"rollouts compiled": mode, "runs": len(mine), "median s": f"{statistics.median(mine):.2f}",
                      "each run s": " ".join(f"{t:.2f}" for t in mine),
-                     "per rollout s (median)": " ".join(f"{n} {t:.2f}" for n, t in per.items())})
+                     "per rollout s (median)": " ".join(f"{n} {statistics.median(e[n] for e in per):.2f}"
+                                                        for n in (per[0] if per else {}))})
     print(f"the periodic evaluator's compile ({runs[0]['programs']} rollouts, the default preset on "
           f"{runs[0]['backend']}), launch of the compile to its end")
     print_table(rows, list(rows[0]))

@@ -11,7 +11,7 @@
 #   training command with FLAGS, timed launch to exit; and trainx:NAME:XLAFLAGS, the default preset's
 #   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process; '+' for spaces), and
 #   startupx:NAME:XLAFLAGS, the start-up bench's cold run (STARTUP_RUNS for others) with them and its program list;
-#   compilelog:NAME:MODULES, a short default run with TF_CPP_VMODULE=MODULES ('+' for commas), XLA's timers; trainarg:NAME:ARGS and
+#   trainarg:NAME:ARGS and
 #   profilearg:NAME:ARGS, that throughput and the profile with the benches' own flags ARGS (e.g.
 #   trainarg:perarray:--optimizer,per-array). Every run or sweep NAME
 #   of this invocation comes back as one NAME.tgz (its best/ and policy/ folders, metrics, results, config,
@@ -59,12 +59,9 @@ for part in $parts; do case $part in
   profilearg:*) name=${part#profilearg:}; flags=${name#*:}; name=${name%%:*}  # the profile with the bench's own flags
     TMO=150 run "profile_$name" python3 -m bench.profile_step --envs 8192 --env-step ${flags//,/ } --json "$R/profile_$name.json";;
   updateops) TMO=120 run updateops python3 -m bench.update_ops --json "$R/update_ops.json";;  # the PPO update, flat vs per-array optimizer
-  evalcompile) TMO=240 run evalcompile python3 -m bench.eval_compile --repeats 2 --json "$R/eval_compile.json";;  # the evaluator's two rollouts on one thread or two
+  evalcompile) TMO=300 run evalcompile python3 -m bench.eval_compile --repeats 2 --json "$R/eval_compile.json";;  # the evaluator's two rollouts on one thread or two
   overlap) TMO=150 run overlap python3 -m bench.import_overlap --repeats 4 --json "$R/import_overlap.json";;  # the backend started beside the imports or after
   xlaflags) TMO=60 run xlaflags env XLA_FLAGS=--help python3 -c "import jax; jax.numpy.zeros(1)";;  # every XLA flag this jaxlib knows
-  compilelog:*) name=${part#compilelog:}; flags=${name#*:}; name=${name%%:*}  # one short run with XLA's compile-phase timers logged
-    TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=${flags//+/,} TMO=150 run "compilelog_$name" python3 -m icarus_jax.train --out "$R/compilelog_$name" --no-progress --total-steps 2621440 --eval-every-chunks 0
-    grep -E "took|Compil" "$R/compilelog_$name.log" | head -200 > "$R/compilelog_$name.top"; tail -40 "$R/compilelog_$name.top";;
   importtime) TMO=60 run importtime python3 -X importtime -c "import icarus_jax.train.cli, icarus_jax.train.loop, jax; jax.devices()"  # the modules' cumulative import times
     sort -t'|' -k2 -n -r "$R/importtime.log" | head -30 > "$R/importtime.top"; cat "$R/importtime.top";;
   brax) TMO=150 run brax python3 bench/brax_peer.py --num-envs 8192 --steps 40000000 --chunks 3 --json "$R/brax.json";;

@@ -15,14 +15,11 @@ falls on both; medians are printed. A gain here is what would put that thread in
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
-import sys
 import time
 
-from bench.common import print_table, write_json
+from bench.common import alternating, child_json, print_table, write_json
 
 CHILD = r'''
 import json, sys, time
@@ -44,12 +41,7 @@ print("@@overlap " + json.dumps({"imports_s": t1 - t0, "devices_s": t2 - t0, "ba
 
 def run_once(mode: str) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "ICARUS_JAX_NO_COMPILE_CACHE"}
-    proc = subprocess.run([sys.executable, "-c", CHILD, repr(time.time()), mode], env=env,
-                          capture_output=True, text=True)
-    for line in proc.stdout.splitlines():
-        if line.startswith("@@overlap "):
-            return {"mode": mode, **json.loads(line[len("@@overlap "):])}
-    raise SystemExit(f"{mode} run failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
+    return child_json(CHILD, [repr(time.time()), mode], "@@overlap ", env)
 
 
 def main() -> None:
@@ -57,7 +49,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    runs = [run_once(mode) for _ in range(args.repeats) for mode in ("after", "beside")]
+    runs = alternating(run_once, ("after", "beside"), args.repeats)
     rows = []
     for mode in ("after", "beside"):
         mine = [r for r in runs if r["mode"] == mode]

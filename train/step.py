@@ -70,7 +70,8 @@ def make_optimizer(config: TrainConfig, flat: bool = True) -> optax.GradientTran
     into one vector (the same arithmetic): a gradient step then compiles to about a third fewer
     operations than with one per parameter array (the GPU default's step on the CPU: 100 against
     164, `python -m bench.update_ops`), and a GPU's update of small networks waits on the
-    launches. Its time on a GPU is not yet measured (BENCHMARKS.md, "Not measured"). `flat=False`
+    launches: on one H200 the PPO update took 32.4 ms against 36.0 ms per-array, 4.52M env steps/s
+    against 4.39M (BENCHMARKS.md, "Training throughput"). `flat=False`
     is the per-array form, whose optimizer state older checkpoints hold (`flat_opt_state`)."""
     if config.lr_schedule == "linear":
         updates = config.num_iterations * config.update_epochs * config.num_minibatches
