@@ -59,7 +59,7 @@ for part in $parts; do case $part in
   profilearg:*) name=${part#profilearg:}; flags=${name#*:}; name=${name%%:*}  # the profile with the bench's own flags
     TMO=150 run "profile_$name" python3 -m bench.profile_step --envs 8192 --env-step ${flags//,/ } --json "$R/profile_$name.json";;
   updateops) TMO=120 run updateops python3 -m bench.update_ops --json "$R/update_ops.json";;  # the PPO update, flat vs per-array optimizer
-  evalcompile) TMO=300 run evalcompile python3 -m bench.eval_compile --repeats 2 --json "$R/eval_compile.json";;  # the evaluator's two rollouts on one thread or two
+  evalcompile) TMO=${EVAL_TMO:-300} run evalcompile python3 -m bench.eval_compile --repeats 2 --json "$R/eval_compile.json";;  # the evaluator's two rollouts on one thread or two
   overlap) TMO=150 run overlap python3 -m bench.import_overlap --repeats 4 --json "$R/import_overlap.json";;  # the backend started beside the imports or after
   xlaflags) TMO=60 run xlaflags env XLA_FLAGS=--help python3 -c "import jax; jax.numpy.zeros(1)";;  # every XLA flag this jaxlib knows
   importtime) TMO=60 run importtime python3 -X importtime -c "import icarus_jax.train.cli, icarus_jax.train.loop, jax; jax.devices()"  # the modules' cumulative import times
@@ -87,7 +87,8 @@ for part in $parts; do case $part in
   run:*) name=${part#run:}; flags=${name#*:}; name=${name%%:*}  # one command, as a user runs it
     s0=$(python3 -c 'import time; print(time.time())')
     TMO=${RUN_TMO:-200} run "$name" python3 -m icarus_jax.train --out "$R/$name" --no-progress ${flags//,/ }
-    python3 -c "import json,sys,time; json.dump({'wall_s': time.time() - float(sys.argv[1]), 'command': sys.argv[2]}, open(sys.argv[3], 'w'))" \
+    # launch_unix: when it was launched, against which its evaluations' files are timed (their mtimes)
+    python3 -c "import json,sys,time; json.dump({'wall_s': time.time() - float(sys.argv[1]), 'launch_unix': float(sys.argv[1]), 'command': sys.argv[2]}, open(sys.argv[3], 'w'))" \
       "$s0" "python -m icarus_jax.train ${flags//,/ }" "$R/$name/command_wall_s.json"
     python3 -m bench.reliability --analyse "$R/$name" --cadence "${CADENCE:-0}" --json "$R/$name.reliability.json" > "$R/$name.reliability" 2>&1
     cat "$R/$name.reliability";;

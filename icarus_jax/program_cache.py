@@ -168,6 +168,28 @@ class CachedProgram:
         started.wait()  # the lock is held before any call can take it
         return True
 
+    def compiled(self, *args_like) -> Callable:
+        """This program compiled here and now for arguments shaped like `args_like` (arrays or
+        ShapeDtypeStructs: only their shapes are read): a function of such arguments that runs it
+        without compiling, for a caller that compiles on its own thread (the periodic evaluator).
+        Its traced form comes from disk or is traced and kept, as a call's would; with no cache in
+        use it is `jax.jit(fn)` compiled ahead of time."""
+        if cache_dir() is None:
+            donate = tuple(range(len(args_like))) if self.donate else ()
+            return jax.jit(self.fn, donate_argnums=donate).lower(*args_like).compile()
+        leaves, treedef = jax.tree_util.tree_flatten(args_like)
+        abstract = _committed_like(leaves)
+        flat, out_treedef = self._entry(treedef, abstract)
+        executable = flat.lower(*abstract).compile()
+        device = jax.devices()[0]
+
+        def run(*args):
+            arg_leaves, arg_treedef = jax.tree_util.tree_flatten(args)
+            if arg_treedef != treedef:
+                raise TypeError(f"{self.name}: compiled for arguments {treedef}, called with {arg_treedef}")
+            return jax.tree_util.tree_unflatten(out_treedef[-1], executable(*jax.device_put(arg_leaves, device)))
+        return run
+
     def _cache_size(self) -> int:
         """Compiled programs, as `jax.jit(...)._cache_size()` counts them."""
         plain = self._plain._cache_size() if self._plain is not None else 0

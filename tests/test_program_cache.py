@@ -195,3 +195,33 @@ def test_compile_ahead_without_a_cache_starts_nothing(monkeypatch, tmp_path):
     program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
     assert program.out_like(ARGS) is None and not program.compile_ahead(ARGS)
     np.testing.assert_array_equal(np.asarray(program(ARGS)["y"]), [1.0, 4.0, 7.0, 10.0])
+
+
+def test_compiled_runs_the_kept_program_without_compiling_at_its_calls(cache):
+    compiles = _backend_compiles()
+    like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ARGS)
+    # A scale no earlier run used, so the persistent compilation cache cannot hold its program.
+    scale = 4.0 + int.from_bytes(os.urandom(2), "little") / 65536
+    run = CachedProgram(_affine(scale), "toy", {"scale": scale}, donate=False).compiled(like)
+    before = len(compiles)
+    assert before >= 1
+    out = run({"x": np.arange(4.0, dtype=np.float32), "n": np.int32(2)})  # host arrays are put on the device
+    np.testing.assert_allclose(np.asarray(out["y"]), scale * np.arange(4.0) + 1.0, rtol=1e-6)
+    assert int(out["n"]) == 3 and len(compiles) == before
+    # A second program object (a later process) reads the kept file back and is not traced.
+    again = CachedProgram(_untraceable, "toy", {"scale": scale}, donate=False)
+    np.testing.assert_array_equal(np.asarray(again.compiled(like)(ARGS)["y"]), np.asarray(out["y"]))
+    assert (again.traced, again.loaded) == (0, 1)
+    # Compiled for one set of shapes: other shapes or another tree are refused, never recompiled.
+    with pytest.raises(TypeError):
+        run({"x": jnp.arange(5.0), "n": jnp.int32(2)})
+    with pytest.raises(TypeError, match="compiled for arguments"):
+        run({"x": jnp.arange(4.0)})
+
+
+def test_compiled_without_a_cache_is_jits_ahead_of_time_compile(monkeypatch):
+    monkeypatch.setattr(program_cache, "cache_dir", lambda: None)
+    program = CachedProgram(_affine(3.0), "toy", {"scale": 3.0}, donate=False)
+    out = program.compiled(ARGS)(ARGS)
+    np.testing.assert_array_equal(np.asarray(out["y"]), [1.0, 4.0, 7.0, 10.0])
+    assert (program.traced, program.loaded) == (0, 0)

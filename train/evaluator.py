@@ -1,10 +1,12 @@
 """The periodic Track Alpha evaluation of a training run, compiled once per run and ahead of time.
 
-`PeriodicEvaluator` lowers and compiles the harness's rollouts from the parameters' shapes alone
-(`jax.jit(...).lower(...).compile()`) in a thread (XLA compiles release the GIL) that the loop
-starts beside the training step's compile, or right after it on a small host
-(`train.loop.SPARE_CORES_FOR_COMPILE`): no evaluation ever compiles inside the loop. With `n_seeds`, one vmapped call scores every
-seed of a sweep.
+`PeriodicEvaluator` compiles the harness's rollouts from the parameters' shapes alone, ahead of
+time, in a thread (XLA compiles release the GIL) that the loop starts beside the training step's
+compile, or right after it on a small host (`train.loop.SPARE_CORES_FOR_COMPILE`): no evaluation
+ever compiles inside the loop. Their traced forms are kept on disk as the training programs' are
+(`icarus_jax.program_cache`), so a second start of a run neither traces nor compiles them (on this
+CPU: 1.3 s against 6.9 s of tracing and reading back). With `n_seeds`, one vmapped call scores
+every seed of a sweep.
 
 Each evaluation scores the Track Alpha benchmark (for the logs) and the validation sets of
 `icarus_jax.eval.selection` (Track Alpha from other seeds, reusing the benchmark's compiled
@@ -21,12 +23,15 @@ import jax
 import jax.numpy as jnp
 
 from icarus_jax.config import TrainConfig
-from icarus_jax.eval.harness import EvalCourse, default_max_steps, default_seed_base, make_eval_env, resolve_course
+from icarus_jax.eval.harness import (
+    EvalCourse, course_name, default_max_steps, default_seed_base, harness_hash, make_eval_env, resolve_course)
 from icarus_jax.eval.kpis import summarize
 from icarus_jax.eval.rollout import rollout_fn
 from icarus_jax.eval.selection import SELECTION_RULE, pooled_kpis, validation_sets
+from icarus_jax.program_cache import cached_jit
 from icarus_jax.train.networks import DeterministicPolicy
 from icarus_jax.train.policy import modules_for
+from icarus_jax.train.step import program_key
 
 
 def _abstract(tree):
@@ -53,7 +58,12 @@ class PeriodicEvaluator:
         for name in dict.fromkeys(c for c, _ in self.sets):
             self.envs[name] = make_eval_env(name, max_steps, config.action_mode)
             rollout = rollout_fn(self.envs[name], policy, max_steps, False)
-            self._rollouts[name] = rollout if n_seeds is None else jax.vmap(rollout, in_axes=(0, None))
+            rollout = rollout if n_seeds is None else jax.vmap(rollout, in_axes=(0, None))
+            # Kept on disk as the training programs are (program_cache): a second start of the
+            # run reads the traced rollouts back instead of tracing them beside its first chunks.
+            self._rollouts[name] = cached_jit(rollout, "rollout", {
+                "program": program_key(config), "course": course_name(name), "n_seeds": n_seeds,
+                "harness": harness_hash(name, max_steps, config.action_mode)})
         self.env = self.envs[course]
         self.seeds = self.seed_base + jnp.arange(config.eval_episodes, dtype=jnp.uint32)
         self._compiled = None
@@ -74,8 +84,8 @@ class PeriodicEvaluator:
     def _compile(self, abstract) -> None:
         t0 = time.perf_counter()
         try:
-            self._compiled = {name: jax.jit(fn).lower(abstract, self.seeds).compile()
-                              for name, fn in self._rollouts.items()}
+            self._compiled = {name: program.compiled(abstract, self.seeds)
+                              for name, program in self._rollouts.items()}
         except BaseException as err:  # re-raised in the loop's thread by `wait`
             self._error = err
         self.compile_s = time.perf_counter() - t0
