@@ -3,7 +3,7 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
 # packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime updateops overlap xlaflags evalcompile
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime updateops overlap xlaflags evalcompile firsts
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
@@ -59,7 +59,8 @@ for part in $parts; do case $part in
   profilearg:*) name=${part#profilearg:}; flags=${name#*:}; name=${name%%:*}  # the profile with the bench's own flags
     TMO=150 run "profile_$name" python3 -m bench.profile_step --envs 8192 --env-step ${flags//,/ } --json "$R/profile_$name.json";;
   updateops) TMO=120 run updateops python3 -m bench.update_ops --json "$R/update_ops.json";;  # the PPO update, flat vs per-array optimizer
-  evalcompile) TMO=${EVAL_TMO:-300} run evalcompile python3 -m bench.eval_compile --repeats 2 --json "$R/eval_compile.json";;  # the evaluator's two rollouts on one thread or two
+  evalcompile) TMO=${EVAL_TMO:-300} run evalcompile python3 -m bench.eval_compile --repeats ${EVAL_REPEATS:-2} --json "$R/eval_compile.json";;  # the evaluator's two rollouts on one thread or two
+  firsts) TMO=${FIRSTS_TMO:-300} run firsts python3 -m bench.first_s --modes early loop --repeats ${FIRSTS_REPEATS:-1} --limit-s 140 --json "$R/first_s.json";;  # launch to the first S, the evaluator compiled early or with the loop
   overlap) TMO=150 run overlap python3 -m bench.import_overlap --repeats 4 --json "$R/import_overlap.json";;  # the backend started beside the imports or after
   xlaflags) TMO=60 run xlaflags env XLA_FLAGS=--help python3 -c "import jax; jax.numpy.zeros(1)";;  # every XLA flag this jaxlib knows
   importtime) TMO=60 run importtime python3 -X importtime -c "import icarus_jax.train.cli, icarus_jax.train.loop, jax; jax.devices()"  # the modules' cumulative import times

@@ -111,6 +111,9 @@ class CachedProgram:
         # compile already under way instead of starting a second one.
         self._lock = threading.RLock()
         self._ahead: threading.Thread | None = None
+        # Set once `compile_ahead` has traced (or read back) and lowered its program, or failed:
+        # what is left is XLA's compile, which releases the GIL.
+        self.lowered_ahead = threading.Event()
 
     def __call__(self, *args):
         if cache_dir() is None:  # no cache in use: exactly jax.jit
@@ -148,7 +151,8 @@ class CachedProgram:
         ShapeDtypeStructs: only their shapes are read) on a thread, so the host can do other
         work meanwhile; the first call with such arguments waits for it and then runs without
         compiling. A failure here is silent: that call then compiles as it always does. False
-        (nothing started) while no cache is in use or once started."""
+        (nothing started) while no cache is in use or once started. `lowered_ahead` is set when
+        its Python part (tracing or reading back, lowering) is done."""
         if cache_dir() is None or self._ahead is not None:
             return False
         leaves, treedef = jax.tree_util.tree_flatten(args_like)
@@ -159,9 +163,13 @@ class CachedProgram:
             with self._lock:
                 started.set()
                 try:  # jit's own caches keep the executable for the first call
-                    self._entry(treedef, abstract)[0].lower(*abstract).compile()
+                    lowered = self._entry(treedef, abstract)[0].lower(*abstract)
+                    self.lowered_ahead.set()
+                    lowered.compile()
                 except Exception:
                     pass
+                finally:
+                    self.lowered_ahead.set()
 
         self._ahead = threading.Thread(target=work, daemon=True, name=f"icarus-compile-{self.name}")
         self._ahead.start()

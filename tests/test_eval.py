@@ -567,3 +567,49 @@ def test_benchmark_hashes_are_harness_1_0s():
     assert harness_hash("track_alpha") == "c7c063b96336afd4"
     assert harness_hash("random") == "3d957299853203e9"
     assert harness_hash("random_max") == "a44d73eca36193f1"
+
+
+def test_the_periodic_evaluator_compiles_after_its_signal_and_side_by_side(monkeypatch):
+    # Its rollouts stood in for by two toy kept programs that record their compile's thread; the
+    # real rollouts' compile is what the training runs exercise.
+    import dataclasses
+    import threading
+
+    from icarus_jax import program_cache
+    from icarus_jax.config import PRESETS
+    from icarus_jax.program_cache import CachedProgram
+    from icarus_jax.train.evaluator import PeriodicEvaluator
+
+    monkeypatch.setattr(program_cache, "cache_dir", lambda: None)
+    threads = []
+
+    class Toy(CachedProgram):
+        def compiled(self, *args_like):
+            threads.append(threading.current_thread().name)
+            return super().compiled(*args_like)
+
+    def make(parallel, after=None, fn=lambda params, seeds: params["w"] * seeds):
+        evaluator = PeriodicEvaluator(dataclasses.replace(PRESETS["smoke"], eval_episodes=2))
+        evaluator._rollouts = {name: Toy(fn, f"toy{i}", None, False) for i, name in enumerate(evaluator._rollouts)}
+        evaluator.compile_async({"w": jnp.zeros(2)}, after=after, parallel=parallel)
+        return evaluator
+
+    signal = threading.Event()
+    waiting = make(parallel=True, after=signal)
+    waiting._thread.join(timeout=0.5)
+    assert waiting._thread.is_alive() and threads == []  # nothing compiles before the signal
+    signal.set()
+    waiting.wait()
+    assert waiting._compiled is not None and waiting.compile_s > 0
+    assert len(threads) == 2 and len(set(threads)) == 2  # one thread per rollout
+    threads.clear()
+    one = make(parallel=False)
+    one.wait()
+    assert threads == ["icarus-eval-compile"] * 2  # one after the other on the evaluator's thread
+    np.testing.assert_array_equal(np.asarray(next(iter(one._compiled.values()))({"w": jnp.full(2, 3.0)}, one.seeds)),
+                                  3.0 * np.asarray(one.seeds))
+    # A rollout that cannot compile: its error comes out of `wait`, in the caller's thread.
+    def broken(params, seeds):
+        raise ValueError("no such rollout")
+    with pytest.raises(ValueError, match="no such rollout"):
+        make(parallel=True, fn=broken).wait()

@@ -375,3 +375,36 @@ def test_cpu_form_of_the_default_preset_fits_20_minutes_and_evaluates():
     # nor when a shape came from a policy (--init pretrained on a CPU trains (256, 256) networks)
     assert expected_duration("default", "cpu", set(), dataclasses.replace(cpu, hidden=(256, 256))) is None
     assert expected_duration("smoke", "cpu", set(), PRESETS["smoke"]) is None
+
+
+def test_a_host_with_spare_cores_starts_the_evaluator_once_the_chunk_is_lowered(tmp_path, monkeypatch):
+    from icarus_jax.train import loop
+
+    calls = []
+
+    def record(evaluator, params_like, after=None):
+        calls.append({"evaluator": evaluator, "like": params_like, "after": after})
+        return True
+
+    monkeypatch.setattr(loop, "spare_cores", lambda: True)
+    monkeypatch.setattr(loop, "compile_evaluator_ahead", record)
+    # Program objects of their own, as in a fresh process (an earlier run here compiled its chunk
+    # ahead already); their traced and compiled forms still come from the caches on disk.
+    from icarus_jax import program_cache
+    monkeypatch.setattr(program_cache, "_PROGRAMS", {})
+    docs = iter([{"kpis": _kpis("D", 0.0, None), "validation": {"kpis": _kpis("D", 0.0, None), "sets": []}}
+                 for _ in range(3)])
+    evaluator = lambda params: next(docs)  # noqa: E731
+    cfg = dataclasses.replace(TINY_CFG, total_steps=2 * TINY_CFG.steps_per_iteration)
+    loop.train(cfg, tmp_path / "run", show_progress=False, evaluator=evaluator)
+    # Once before the initial state's program runs (after the chunk's lowering), once more as the
+    # loop starts (a no-op for an evaluator already compiling); both for the run's own evaluator.
+    assert [c["evaluator"] is evaluator for c in calls] == [True, True]
+    early, at_loop = calls
+    chunk = loop.make_train_chunk(cfg, loop.env_for(cfg), keep_traced=True)  # the run's program object
+    assert early["after"] is chunk.lowered_ahead and at_loop["after"] is None
+    from icarus_jax.train.policy import load_policy
+    final = load_policy(tmp_path / "run" / "policy")[1]
+    for like in (early["like"], at_loop["like"]):  # the parameters' shapes, known before any ran
+        assert [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(like)] == \
+            [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(final)]

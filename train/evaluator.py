@@ -72,22 +72,47 @@ class PeriodicEvaluator:
         self.compile_s: float | None = None
         self._compile_reported = False
 
-    def compile_async(self, params_like: Any) -> None:
-        """Start compiling for parameters shaped like `params_like` (not read, only its shapes)."""
+    def compile_async(self, params_like: Any, *, after: threading.Event | None = None,
+                      parallel: bool = False) -> None:
+        """Start compiling for parameters shaped like `params_like` (not read, only its shapes):
+        once `after` is set, if given (the training chunk's Python work done, so the two do not
+        take turns at the GIL); with `parallel`, each rollout on a thread of its own (a host with
+        cores to spare: one H100, 24.1 s one after the other, 19.6 s side by side)."""
         if self._compiled is not None or self._thread is not None:
             return
         abstract = _abstract(params_like)
-        self._thread = threading.Thread(target=self._compile, args=(abstract,), daemon=True,
+        self._thread = threading.Thread(target=self._compile, args=(abstract, after, parallel), daemon=True,
                                         name="icarus-eval-compile")
         self._thread.start()
 
-    def _compile(self, abstract) -> None:
+    def _compile(self, abstract, after: threading.Event | None, parallel: bool) -> None:
+        if after is not None:
+            after.wait()
         t0 = time.perf_counter()
-        try:
-            self._compiled = {name: program.compiled(abstract, self.seeds)
-                              for name, program in self._rollouts.items()}
-        except BaseException as err:  # re-raised in the loop's thread by `wait`
-            self._error = err
+        compiled, errors = {}, []
+
+        def compile_one(name, program):
+            try:
+                compiled[name] = program.compiled(abstract, self.seeds)
+            except BaseException as err:  # re-raised in the loop's thread by `wait`
+                errors.append(err)
+
+        if parallel and len(self._rollouts) > 1:
+            threads = [threading.Thread(target=compile_one, args=item, daemon=True, name=f"icarus-eval-compile-{i}")
+                       for i, item in enumerate(self._rollouts.items())]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+        else:
+            for item in self._rollouts.items():
+                compile_one(*item)
+                if errors:
+                    break
+        if errors:
+            self._error = errors[0]
+        else:
+            self._compiled = compiled
         self.compile_s = time.perf_counter() - t0
 
     def wait(self) -> None:

@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import os
 import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -39,6 +40,24 @@ RESULTS_VERSION = "1.0"
 # 2-core CPU two compiles at once delayed the first iteration and saved nothing). The first
 # evaluation waits for it only if it is not done by then.
 SPARE_CORES_FOR_COMPILE = 4
+
+
+def spare_cores() -> bool:
+    """Whether this host compiles the evaluator beside the training step (SPARE_CORES_FOR_COMPILE)."""
+    return (os.cpu_count() or 1) >= SPARE_CORES_FOR_COMPILE
+
+
+def compile_evaluator_ahead(evaluator, params_like, after: threading.Event | None = None) -> bool:
+    """Start the evaluator's ahead-of-time compile, if it has one (False if not): on a host with
+    cores to spare, its rollouts side by side and, given `after`, once that is set."""
+    start = getattr(evaluator, "compile_async", None)
+    if start is None:
+        return False
+    if isinstance(evaluator, PeriodicEvaluator):
+        start(params_like, after=after, parallel=spare_cores())
+    else:
+        start(params_like)
+    return True
 
 
 class TrainingDiverged(RuntimeError):
@@ -270,7 +289,12 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
         chunk = make_train_chunk(config, env, keep_traced=True)
         like = init.out_like(*init_args)
         if like is not None:
-            chunk.compile_ahead(like)
+            started = chunk.compile_ahead(like)
+            if spare_cores() and config.eval_every_chunks > 0:
+                # The evaluator as well, once the chunk's tracing is done: on one H100 the first
+                # evaluation had waited 15 s for an evaluator started with the loop.
+                evaluator = evaluator if evaluator is not None else default_evaluator(config)
+                compile_evaluator_ahead(evaluator, like.params, after=chunk.lowered_ahead if started else None)
     ts = unalias(init(*init_args))
     wall_offset = 0.0
     if resume:
@@ -321,23 +345,22 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
     t_start = time.monotonic()
     compile_s, stopped_by = None, None
     chunks_done = int(np.min(np.asarray(ts.iteration))) // chunk_len
-    compile_ahead = getattr(evaluator, "compile_async", None)
-    if not (compile_ahead is not None and config.eval_every_chunks and chunks_done < n_chunks):
-        compile_ahead = None
+    compile_ahead = evaluator is not None and bool(config.eval_every_chunks) and chunks_done < n_chunks
     params_like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts.params)
-    if compile_ahead is not None and (os.cpu_count() or 1) >= SPARE_CORES_FOR_COMPILE:
-        # A host with cores to spare compiles the evaluator beside the training step's compile.
-        compile_ahead(params_like)
-        compile_ahead = None
+    if compile_ahead and spare_cores():
+        # A host with cores to spare compiles the evaluator beside the training step's compile
+        # (a no-op if the run started it already).
+        compile_evaluator_ahead(evaluator, params_like)
+        compile_ahead = False
     with _StopFlag() as stop:
         while chunks_done < n_chunks:
             t0 = time.monotonic()
             new_ts, metrics = chunk(ts)
-            if compile_ahead is not None:
+            if compile_ahead:
                 # A small host: once the step is compiled and the first chunk dispatched, so the
                 # two compiles do not share its cores and delay the first iteration.
-                compile_ahead(params_like)
-                compile_ahead = None
+                compile_evaluator_ahead(evaluator, params_like)
+                compile_ahead = False
             metrics = jax.device_get(metrics)
             if compile_s is None:
                 compile_s = time.monotonic() - t0
