@@ -94,8 +94,9 @@ def make_train_chunk(*a, **k):
                 os._exit(0)
         calls[0] += 1
         return out
-    if hasattr(chunk, "compile_ahead"):
-        timed.compile_ahead = chunk.compile_ahead
+    for name in ("compile_ahead", "lowered_ahead"):  # what the loop reads of the chunk
+        if hasattr(chunk, name):
+            setattr(timed, name, getattr(chunk, name))
     return timed
 loop.make_train_chunk = make_train_chunk
 FULL = os.environ.get("STARTUP_FULL") == "1"

@@ -294,7 +294,8 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
                 # The evaluator as well, once the chunk's tracing is done: on one H100 the first
                 # evaluation had waited 15 s for an evaluator started with the loop.
                 evaluator = evaluator if evaluator is not None else default_evaluator(config)
-                compile_evaluator_ahead(evaluator, like.params, after=chunk.lowered_ahead if started else None)
+                after = getattr(chunk, "lowered_ahead", None) if started else None
+                compile_evaluator_ahead(evaluator, like.params, after=after)
     ts = unalias(init(*init_args))
     wall_offset = 0.0
     if resume:
