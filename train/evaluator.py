@@ -2,11 +2,12 @@
 
 `PeriodicEvaluator` compiles the harness's rollouts from the parameters' shapes alone, ahead of
 time, in a thread (XLA compiles release the GIL) that the loop starts beside the training step's
-compile, or right after it on a small host (`train.loop.SPARE_CORES_FOR_COMPILE`): no evaluation
-ever compiles inside the loop. Their traced forms are kept on disk as the training programs' are
+compile once the step's tracing is done, its rollouts side by side, or right after that compile
+on a small host (`train.loop.SPARE_CORES_FOR_COMPILE`): no evaluation ever compiles inside the
+loop. Their traced forms are kept on disk as the training programs' are
 (`icarus_jax.program_cache`), so a second start of a run neither traces nor compiles them (on this
-CPU: 1.3 s against 6.9 s of tracing and reading back). With `n_seeds`, one vmapped call scores
-every seed of a sweep.
+CPU 1.3 s, against 8.3 s to trace them again). With `n_seeds`, one vmapped call scores every seed
+of a sweep.
 
 Each evaluation scores the Track Alpha benchmark (for the logs) and the validation sets of
 `icarus_jax.eval.selection` (Track Alpha from other seeds, reusing the benchmark's compiled
@@ -77,7 +78,8 @@ class PeriodicEvaluator:
         """Start compiling for parameters shaped like `params_like` (not read, only its shapes):
         once `after` is set, if given (the training chunk's Python work done, so the two do not
         take turns at the GIL); with `parallel`, each rollout on a thread of its own (a host with
-        cores to spare: one H100, 24.1 s one after the other, 19.6 s side by side)."""
+        cores to spare; compiled alone, one H100 took 24.1 s one after the other and 19.6 s side
+        by side, one H200 23.7 s and 14.4 s)."""
         if self._compiled is not None or self._thread is not None:
             return
         abstract = _abstract(params_like)

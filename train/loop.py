@@ -292,7 +292,7 @@ def _train_locked(config, run_dir, cleanup, checkpointers, resume, overrides, sh
             started = chunk.compile_ahead(like)
             if spare_cores() and config.eval_every_chunks > 0:
                 # The evaluator as well, once the chunk's tracing is done: on one H100 the first
-                # evaluation had waited 15 s for an evaluator started with the loop.
+                # evaluation had waited about 16 s for an evaluator started with the loop.
                 evaluator = evaluator if evaluator is not None else default_evaluator(config)
                 after = getattr(chunk, "lowered_ahead", None) if started else None
                 compile_evaluator_ahead(evaluator, like.params, after=after)
