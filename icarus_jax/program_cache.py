@@ -117,9 +117,7 @@ class CachedProgram:
 
     def __call__(self, *args):
         if cache_dir() is None:  # no cache in use: exactly jax.jit
-            if self._plain is None:
-                self._plain = jax.jit(self.fn, donate_argnums=tuple(range(len(args))) if self.donate else ())
-            return self._plain(*args)
+            return self._plain_jit(len(args))(*args)
         leaves, treedef = jax.tree_util.tree_flatten(args)
         # An exported program's results are committed to its device; committing every argument
         # too gives a state from the host (a resume) and one from a previous call one signature,
@@ -136,14 +134,25 @@ class CachedProgram:
                 entry = self._entries[treedef] = self._build(treedef, leaves)
             return entry
 
+    def _plain_jit(self, n: int) -> Callable:
+        """`jax.jit(fn)` itself, for `n` arguments (what runs while no cache is in use)."""
+        if self._plain is None:
+            self._plain = jax.jit(self.fn, donate_argnums=tuple(range(n)) if self.donate else ())
+        return self._plain
+
+    def _abstract_entry(self, args_like: tuple) -> tuple[Any, list, Callable, list]:
+        """(input treedef, abstract leaves committed to device 0, flat jit, [out treedef]) for
+        arguments shaped like `args_like`: the entry traced or read back, nothing compiled."""
+        leaves, treedef = jax.tree_util.tree_flatten(args_like)
+        abstract = _committed_like(leaves)
+        return (treedef, abstract, *self._entry(treedef, abstract))
+
     def out_like(self, *args) -> Any:
         """The results' shapes and dtypes for `args` (ShapeDtypeStructs), without compiling: the
         program is traced (or read back from disk), not run. None while no cache is in use."""
         if cache_dir() is None:
             return None
-        leaves, treedef = jax.tree_util.tree_flatten(args)
-        abstract = _committed_like(leaves)
-        flat, out_treedef = self._entry(treedef, abstract)
+        _, abstract, flat, out_treedef = self._abstract_entry(args)
         return jax.tree_util.tree_unflatten(out_treedef[-1], jax.eval_shape(flat, *abstract))
 
     def compile_ahead(self, *args_like) -> bool:
@@ -155,15 +164,14 @@ class CachedProgram:
         its Python part (tracing or reading back, lowering) is done."""
         if cache_dir() is None or self._ahead is not None:
             return False
-        leaves, treedef = jax.tree_util.tree_flatten(args_like)
-        abstract = _committed_like(leaves)
         started = threading.Event()
 
         def work():
             with self._lock:
                 started.set()
                 try:  # jit's own caches keep the executable for the first call
-                    lowered = self._entry(treedef, abstract)[0].lower(*abstract)
+                    _, abstract, flat, _ = self._abstract_entry(args_like)
+                    lowered = flat.lower(*abstract)
                     self.lowered_ahead.set()
                     lowered.compile()
                 except Exception:
@@ -183,11 +191,8 @@ class CachedProgram:
         Its traced form comes from disk or is traced and kept, as a call's would; with no cache in
         use it is `jax.jit(fn)` compiled ahead of time."""
         if cache_dir() is None:
-            donate = tuple(range(len(args_like))) if self.donate else ()
-            return jax.jit(self.fn, donate_argnums=donate).lower(*args_like).compile()
-        leaves, treedef = jax.tree_util.tree_flatten(args_like)
-        abstract = _committed_like(leaves)
-        flat, out_treedef = self._entry(treedef, abstract)
+            return self._plain_jit(len(args_like)).lower(*args_like).compile()
+        treedef, abstract, flat, out_treedef = self._abstract_entry(args_like)
         executable = flat.lower(*abstract).compile()
         device = jax.devices()[0]
 
