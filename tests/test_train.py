@@ -143,6 +143,54 @@ def test_the_optimizer_is_clip_then_adam_by_hand_in_either_layout():
     assert states[True][1][0].mu.shape == (10,)  # one vector, not one array per parameter
 
 
+def test_the_update_takes_the_steps_of_a_minibatch_loop_written_out():
+    """`make_ppo_update` against its definition stepped by hand in Python: per epoch a permutation
+    drawn from the split key, per minibatch the loss's gradient, the optimizer on the parameter
+    tree, the update added leaf by leaf and the log-std clipped to its bounds. The parameters and
+    every step's loss parts (epochs x minibatches) agree; a log-std pushed past its cap is held
+    there, as by `project_log_std`."""
+    from icarus_jax.train.policy import ACTION_SIZE, OBS_SIZE, networks_for
+    from icarus_jax.train.step import make_ppo_update
+
+    cfg = dataclasses.replace(PRESETS["smoke"], num_envs=8, unroll_length=4, num_minibatches=4, update_epochs=2,
+                              hidden=(8, 8), learning_rate=3e-2).validate()
+    nets, params = networks_for(cfg)
+    params = params.replace(log_std=jnp.array([LOG_STD_MAX - 1e-4, -0.3, LOG_STD_MIN + 1e-4, -1.0]))
+    n = cfg.steps_per_iteration
+    k = jax.random.split(jax.random.PRNGKey(3), 5)
+    # Advantages that push every std up: the cap is reached and must hold.
+    batch = Batch(obs=jax.random.normal(k[0], (n, OBS_SIZE)), u=3.0 * jax.random.normal(k[1], (n, ACTION_SIZE)),
+                  log_prob=jnp.full((n,), -12.0), advantage=jnp.abs(jax.random.normal(k[3], (n,))) + 1.0,
+                  target=jax.random.normal(k[4], (n,)))
+    opt = make_optimizer(cfg)
+    key = jax.random.PRNGKey(7)
+    got_params, _, got_parts = jax.jit(make_ppo_update(cfg, nets, opt))(params, opt.init(params), key, batch)
+
+    loss_kw = dict(clip_eps=cfg.clip_eps, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef,
+                   normalize_advantage=cfg.normalize_advantage)
+    p, state, parts = params, opt.init(params), []
+    for _ in range(cfg.update_epochs):
+        key, k_perm = jax.random.split(key)
+        perm = np.asarray(jax.random.permutation(k_perm, n)).reshape(cfg.num_minibatches, -1)
+        row = []
+        for idx in perm:
+            mb = jax.tree_util.tree_map(lambda x: x[idx], batch)
+            (_, aux), grads = jax.value_and_grad(ppo_loss, has_aux=True)(p, nets, mb, **loss_kw)
+            updates, state = opt.update(grads, state, p)
+            p = project_log_std(jax.tree_util.tree_map(lambda a, u: a + u, p, updates))
+            row.append({**aux, "grad_norm": np.sqrt(sum(float(jnp.sum(g ** 2)) for g in jax.tree_util.tree_leaves(grads)))})
+        parts.append(row)
+    for a, b in zip(jax.tree_util.tree_leaves(got_params), jax.tree_util.tree_leaves(p)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert float(got_params.log_std[0]) == LOG_STD_MAX  # held at the cap, not past it
+    assert float(got_params.log_std[1]) > -0.3  # moved up, inside the bounds
+    assert sorted(got_parts) == sorted(parts[0][0])
+    for name, values in got_parts.items():
+        assert values.shape == (cfg.update_epochs, cfg.num_minibatches), name
+        want = np.array([[float(step[name]) for step in row] for row in parts])
+        np.testing.assert_allclose(np.asarray(values), want, rtol=1e-4, atol=1e-6, err_msg=name)
+
+
 def test_the_flat_optimizer_compiles_a_gradient_step_to_fewer_operations():
     """What the flat layout is for: the compiled minibatch step has at least one operation fewer
     per parameter array than the per-array layout's (bench.update_ops counts them)."""
@@ -189,6 +237,26 @@ TINY = dataclasses.replace(PRESETS["smoke"], num_envs=16, unroll_length=8, num_m
 def tiny_chunk():
     env = make_env(max_episode_steps=TINY.max_episode_steps)
     return env, make_train_chunk(TINY, env)
+
+
+def test_unalias_gives_every_leaf_its_own_buffer_in_one_program():
+    """A state whose leaves share buffers (one array twice, and jit's equal outputs) comes out
+    with the same values in distinct buffers, from one compiled program for the whole tree."""
+    from icarus_jax.train import step
+
+    shared = jnp.arange(3.0)
+    a, b = jax.jit(lambda: (jnp.zeros((2, 2)), jnp.zeros((2, 2))))()
+    tree = {"x": shared, "y": shared, "a": a, "b": b, "n": jnp.array(7, jnp.int32), "k": jnp.ones((4,), jnp.uint32)}
+    before = step._copy_leaves._cache_size()
+    out = step.unalias(tree)
+    assert step._copy_leaves._cache_size() == before + 1  # one program, whatever the leaves' shapes
+    leaves = jax.tree_util.tree_leaves(out)
+    pointers = {x.unsafe_buffer_pointer() for x in leaves}
+    assert len(pointers) == len(leaves)
+    assert not pointers & {x.unsafe_buffer_pointer() for x in jax.tree_util.tree_leaves(tree)}
+    for x, y in zip(leaves, jax.tree_util.tree_leaves(tree)):
+        assert x.dtype == y.dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_same_seed_same_parameters(tiny_chunk):

@@ -34,7 +34,7 @@ from icarus_jax.envs.tracks import track_file_digest
 from icarus_jax.envs.wrappers import POOL_KEY, AutoResetWrapper, default_pool_size, pool_reuse
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
-from icarus_jax.train.networks import Networks, Params, bounded_log_std, project_log_std, sample_action
+from icarus_jax.train.networks import LOG_STD_MAX, LOG_STD_MIN, Networks, Params, bounded_log_std, sample_action
 from icarus_jax.train.policy import initial_params, modules_for, networks_for
 
 
@@ -176,48 +176,83 @@ def curriculum_table(config: TrainConfig, env: RacingEnv) -> StageTable:
     return widen_windows(env.table, config.min_promotion_window)
 
 
+@jax.jit
+def _copy_leaves(tree):
+    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
+
+
 def unalias(tree):
     """A copy in which no two leaves share a buffer (jit may return one buffer for equal outputs,
-    and a donated argument must not hold the same buffer twice)."""
-    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
+    and a donated argument must not hold the same buffer twice). One program for the whole tree:
+    the TrainState's 448 leaves copied one by one were 448 dispatches and a compile per shape
+    (0.9 s of a warm start on this CPU)."""
+    return _copy_leaves(tree)
 
 
 def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
+def _holds_params(opt_state: optax.OptState) -> bool:
+    """Whether an optimizer state keeps trees shaped like the parameters (the per-array layout)."""
+    is_params = lambda x: isinstance(x, Params)  # noqa: E731
+    return any(is_params(x) for x in jax.tree_util.tree_leaves(opt_state, is_leaf=is_params))
+
+
 def make_ppo_update(config: TrainConfig, nets: Networks, optimizer: optax.GradientTransformation
                     ) -> Callable[[Params, optax.OptState, jax.Array, Batch], tuple[Params, optax.OptState, dict]]:
     """One iteration's PPO update: `update_epochs` passes over the batch, each a fresh permutation
     cut into `num_minibatches` minibatches, one clipped Adam step per minibatch (the log-std held
-    inside its bounds after each). Returns (params, opt_state, the loss parts of every step)."""
+    inside its bounds after each). Returns (params, opt_state, the loss parts of every step).
 
-    def sgd_epoch(carry, _):
-        params, opt_state, key, batch = carry
-        key, k_perm = jax.random.split(key)
-        perm = jax.random.permutation(k_perm, batch.advantage.shape[0])
-        shuffled = jax.tree_util.tree_map(
-            lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), batch)
-
-        def sgd_step(carry, mb):
-            params, opt_state = carry
-            grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
-            (_, parts), grads = grad_fn(params, nets, mb, clip_eps=config.clip_eps,
-                                        vf_coef=config.vf_coef, ent_coef=config.ent_coef,
-                                        normalize_advantage=config.normalize_advantage)
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            params = project_log_std(optax.apply_updates(params, updates))
-            # Of the raveled gradient, as the flat optimizer's clip computes it: one reduction.
-            parts["grad_norm"] = jnp.linalg.norm(ravel_pytree(grads)[0])
-            return (params, opt_state), parts
-
-        (params, opt_state), parts = jax.lax.scan(sgd_step, (params, opt_state), shuffled)
-        return (params, opt_state, key, batch), parts
+    The steps carry the parameters raveled into one vector, as the flat optimizer takes them: a
+    step then adds its update to the parameters in one operation, not one per parameter array,
+    and writes its loss parts as one vector. The same arithmetic as stepping the tree: the
+    parameters come out bit for bit the same (tests/test_train.py)."""
 
     def update(params: Params, opt_state: optax.OptState, key: jax.Array, batch: Batch):
-        (params, opt_state, _, _), parts = jax.lax.scan(
-            sgd_epoch, (params, opt_state, key, batch), None, length=config.update_epochs)
-        return params, opt_state, parts
+        theta, unravel = ravel_pytree(params)
+        # The log-std's place in the vector (leaves in ravel_pytree's order), for the same clip
+        # as `project_log_std` on its slice.
+        marks = params.replace(policy=jax.tree_util.tree_map(lambda x: np.zeros(x.shape, bool), params.policy),
+                               value=jax.tree_util.tree_map(lambda x: np.zeros(x.shape, bool), params.value),
+                               log_std=np.ones(params.log_std.shape, bool))
+        lo, hi = np.flatnonzero(np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(marks)]))[[0, -1]]
+        lo, hi = int(lo), int(hi) + 1
+        per_array = _holds_params(opt_state)
+        names: list[str] = []
+
+        def sgd_step(carry, mb):
+            theta, opt_state = carry
+            grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+            (_, parts), grads = grad_fn(unravel(theta), nets, mb, clip_eps=config.clip_eps,
+                                        vf_coef=config.vf_coef, ent_coef=config.ent_coef,
+                                        normalize_advantage=config.normalize_advantage)
+            g = ravel_pytree(grads)[0]
+            if per_array:  # the per-array optimizer (bench comparisons): a tree in, a tree out
+                updates, opt_state = optimizer.update(unravel(g), opt_state, unravel(theta))
+                updates = ravel_pytree(updates)[0]
+            else:
+                updates, opt_state = optimizer.update(g, opt_state, theta)
+            theta = optax.apply_updates(theta, updates)
+            theta = theta.at[lo:hi].set(jnp.clip(theta[lo:hi], LOG_STD_MIN, LOG_STD_MAX))
+            # Of the raveled gradient, as the flat optimizer's clip computes it: one reduction.
+            parts["grad_norm"] = jnp.linalg.norm(g)
+            names[:] = sorted(parts)
+            return (theta, opt_state), jnp.stack([parts[k] for k in names])
+
+        def sgd_epoch(carry, _):
+            theta, opt_state, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, batch.advantage.shape[0])
+            shuffled = jax.tree_util.tree_map(
+                lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), batch)
+            (theta, opt_state), parts = jax.lax.scan(sgd_step, (theta, opt_state), shuffled)
+            return (theta, opt_state, key), parts
+
+        (theta, opt_state, _), parts = jax.lax.scan(
+            sgd_epoch, (theta, opt_state, key), None, length=config.update_epochs)
+        return unravel(theta), opt_state, {k: parts[..., i] for i, k in enumerate(names)}
 
     return update
 
