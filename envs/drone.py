@@ -249,15 +249,13 @@ class Drone:
         self.params = params
         self.action_mode = ActionMode(action_mode)
         self.model = mjx_model(params)
-        self._allocation = jnp.asarray(params.allocation(), jnp.float32)
-        self._mixer = jnp.asarray(np.linalg.inv(params.allocation()), jnp.float32)
-        self._inertia = jnp.asarray(params.inertia_kgm2, jnp.float32)
-        self._rate_gain = jnp.asarray(
-            [params.rate_gain_rp_per_s, params.rate_gain_rp_per_s, params.rate_gain_yaw_per_s], jnp.float32
-        )
-        self._max_rate = jnp.asarray(
-            [params.max_rate_rp_radps, params.max_rate_rp_radps, params.max_rate_yaw_radps], jnp.float32
-        )
+        self._allocation = jax.device_put(np.asarray(params.allocation(), np.float32))
+        self._mixer = jax.device_put(np.asarray(np.linalg.inv(params.allocation()), np.float32))
+        self._inertia = jax.device_put(np.asarray(params.inertia_kgm2, np.float32))
+        self._rate_gain = jax.device_put(np.asarray(
+            [params.rate_gain_rp_per_s, params.rate_gain_rp_per_s, params.rate_gain_yaw_per_s], np.float32))
+        self._max_rate = jax.device_put(np.asarray(
+            [params.max_rate_rp_radps, params.max_rate_rp_radps, params.max_rate_yaw_radps], np.float32))
         # The drone body's index: the first body after the world.
         self._body = 1
         host = mj_model(params)
@@ -305,12 +303,14 @@ class Drone:
         mujoco.mj_crb(host, d)
         mujoco.mj_factorM(host, d)
         after = jax.tree_util.tree_flatten(mjx.put_data(host, d))
-        fresh = jax.tree_util.tree_flatten(mjx.make_data(self.model))
+        # MJX's own data, its shapes and dtypes only (building it would compile a program for
+        # each of its initial values).
+        fresh = jax.tree_util.tree_flatten(jax.eval_shape(lambda: mjx.make_data(self.model)))
         if not (before[1] == after[1] == fresh[1]):
             return None
         changed = tuple(i for i, (b, a, f) in enumerate(zip(before[0], after[0], fresh[0]))
-                        if not np.array_equal(np.asarray(b), np.asarray(a)) and np.shape(a) == np.shape(f)
-                        and np.asarray(a).dtype == np.asarray(f).dtype)
+                        if not np.array_equal(np.asarray(b), np.asarray(a)) and np.shape(a) == f.shape
+                        and np.asarray(a).dtype == f.dtype)
         return (changed, tuple(jnp.asarray(after[0][i]) for i in changed)) if changed else None
 
     def _with_constant_mass(self, data: mjx.Data) -> mjx.Data:

@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from icarus_jax.errors import field_checker
@@ -174,7 +175,8 @@ def _column(stages: tuple[StageConfig, ...], field: dataclasses.Field) -> jax.Ar
     elif field.name in TABLE_RADIANS:
         values = [v * math.pi / 180 for v in values]
     integral = field.type in ("int", "str", int, str)  # counts, and the layout's number
-    return jnp.asarray(values, jnp.int32 if integral else jnp.float32)
+    # Converted on the host: a conversion on the device compiles a program for each column's shape.
+    return jax.device_put(np.asarray(values, np.int32 if integral else np.float32))
 
 
 @struct.dataclass
