@@ -57,8 +57,11 @@ def code_digest() -> str:
     h = hashlib.sha256()
     for name in _PACKAGES:
         spec = importlib.util.find_spec(name)
-        for root in (spec.submodule_search_locations or []) if spec else []:
-            for path in sorted(Path(root).rglob("*")):
+        # Each package's own folder, not every entry of its search path: in a source checkout
+        # icarus_jax's path holds the checkout itself (icarus_jax/__init__.py), whose runs/,
+        # .git and the rest would change the digest with every run written there.
+        for root in [Path(spec.origin).parent] if spec and spec.origin else []:
+            for path in sorted(root.rglob("*")):
                 if path.is_file() and "__pycache__" not in path.parts and path.suffix != ".pyc":
                     h.update(str(path.relative_to(root)).encode())
                     h.update(path.read_bytes())

@@ -114,6 +114,41 @@ def test_the_digest_is_stable_across_object_addresses():
         == "Contact[(<W object>, <W object>)]"
 
 
+def test_the_code_digest_reads_the_packages_and_nothing_beside_them(tmp_path, monkeypatch):
+    """The code digest changes with a package's files, and not with files beside the packages:
+    a run written into runs/ of a source checkout (where icarus_jax's search path holds the
+    checkout itself) must not make the next start trace every program again."""
+    import importlib.util
+    import shutil
+    from pathlib import Path
+
+    # A copy of the installed packages, laid out as a checkout is: icarus_jax/ beside envs/ etc.
+    root = tmp_path / "checkout"
+    for name in program_cache._PACKAGES:
+        src = Path(importlib.util.find_spec(name).origin).parent
+        shutil.copytree(src, root / name.split(".")[-1], ignore=shutil.ignore_patterns("__pycache__"))
+    real_find_spec = importlib.util.find_spec
+
+    def find_spec(name, *a):
+        spec = real_find_spec(name, *a)
+        if name in program_cache._PACKAGES:
+            folder = root / name.split(".")[-1]
+            spec = importlib.util.spec_from_file_location(
+                name, folder / "__init__.py",
+                submodule_search_locations=[str(folder)] + ([str(root)] if name == "icarus_jax" else []))
+        return spec
+
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+    digest = program_cache.code_digest.__wrapped__
+    before = digest()
+    (root / "runs" / "default-1").mkdir(parents=True)
+    (root / "runs" / "default-1" / "metrics.jsonl").write_text('{"iteration": 1}\n')
+    (root / "notes.txt").write_text("beside the packages")
+    assert digest() == before
+    (root / "train" / "losses.py").write_text((root / "train" / "losses.py").read_text() + "\n# changed\n")
+    assert digest() != before
+
+
 def test_without_flatbuffers_the_program_is_kept_as_a_pickle(cache, monkeypatch):
     """jax.export's serialization needs the optional `flatbuffers` package, which a plain
     `pip install -e .` does not bring: the program is then kept as a pickle and still read back."""
