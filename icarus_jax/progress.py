@@ -152,30 +152,72 @@ class MetricsLog:
 
 
 class TensorBoardLog:
-    """Every iteration's scalars as TensorBoard events under tb/ (a loop callback)."""
+    """Every iteration's scalars as TensorBoard events under tb/ (a loop callback).
 
-    def __init__(self, writer):
-        self._tb = writer
+    The events are written on a thread of their own, which imports tensorboardX when the first
+    scalars arrive: tensorboardX imports PyTorch where it is installed (Colab, most GPU images),
+    3.2 s of a GPU host's warm start when it was imported on the way to the first iteration. An
+    error of the writer (a full disk) is raised on the loop's thread at its next call or at
+    `close`, which writes out everything logged before it returns."""
+
+    def __init__(self, logdir: str | Path):
+        import queue
+        import threading
+        self._logdir = str(logdir)
+        self._queue: queue.Queue = queue.Queue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._write_all, daemon=True, name="icarus-tensorboard")
+        self._thread.start()
 
     @classmethod
     def open(cls, run_dir: str | Path) -> "TensorBoardLog | None":
         """A writer for `run_dir`/tb, or None when tensorboardX is not installed (it is optional)."""
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:
+        import importlib.util
+        if importlib.util.find_spec("tensorboardX") is None:
             return None
-        return cls(SummaryWriter(str(Path(run_dir) / "tb")))
+        return cls(Path(run_dir) / "tb")
+
+    def _write_all(self) -> None:
+        writer = None
+        try:
+            while True:
+                batch = self._queue.get()
+                if batch is None:
+                    break
+                if writer is None:
+                    from tensorboardX import SummaryWriter
+                    writer = SummaryWriter(self._logdir)
+                for tag, value, step in batch:
+                    writer.add_scalar(tag, value, step)
+                writer.flush()
+        except BaseException as err:  # kept for the loop's thread to raise
+            self._error = err
+        finally:
+            if writer is not None:
+                try:
+                    writer.close()
+                except BaseException as err:
+                    self._error = self._error or err
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
 
     def __call__(self, env_steps: float, metrics, eval_result: dict | None) -> None:
+        self._raise_error()
+        batch = []
         for record in getattr(metrics, "records", [metrics]):
             step = int(record.get("env_steps", 0))
-            for k, v in record.items():
-                if isinstance(v, (int, float)) and k != "env_steps":
-                    self._tb.add_scalar(k, v, step)
-        self._tb.flush()
+            batch.extend((k, v, step) for k, v in record.items() if isinstance(v, (int, float)) and k != "env_steps")
+        self._queue.put(batch)
 
     def close(self) -> None:
-        self._tb.close()
+        """Write out what is queued and stop the writer."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self._raise_error()
 
 
 class MetricsError(ValueError):
