@@ -3,7 +3,7 @@
 # per-part profile of a training iteration, fused training throughput, Brax's PPO on the same
 # env in the same process, start-up cold/warm, then the default command. Works in $WORK/r and
 # packs what comes back into $OUT (below). Usage (from the repo root, wheels in .whl):
-#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime updateops overlap xlaflags evalcompile firsts
+#   bash bench/gpu_session.sh [parts...]     parts: env profile train brax startup compile default sweep braxfast export physics importtime updateops overlap xlaflags evalcompile firsts firstcall abstartup
 #   and sweep:NAME:FLAGS, a seed sweep with the config flags FLAGS (commas for spaces), e.g.
 #   sweep:mb32:--seeds,4,--num-minibatches,32 (then its promotion/collapse summary); and
 #   reliability:NAME:FLAGS, the same with bench.reliability's per-seed table and held-out courses
@@ -11,6 +11,8 @@
 #   training command with FLAGS, timed launch to exit; and trainx:NAME:XLAFLAGS, the default preset's
 #   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process; '+' for spaces), and
 #   startupx:NAME:XLAFLAGS, the start-up bench's cold run (STARTUP_RUNS for others) with them and its program list;
+#   ab:NAME:FLAGS, the default preset's throughput of this tree against $BASE_TAR's (an earlier commit), in turns,
+#   and abstartup, the start-up bench the same way;
 #   trainarg:NAME:ARGS and
 #   profilearg:NAME:ARGS, that throughput and the profile with the benches' own flags ARGS (e.g.
 #   trainarg:perarray:--optimizer,per-array). Every run or sweep NAME
@@ -48,12 +50,29 @@ python3 -c "import jax, mujoco, sys; print(jax.__version__, mujoco.__version__, 
 parts=${*:-env profile train brax startup default}
 t0=$(date +%s)
 run() { local name=$1; shift; echo "=== $name $(($(date +%s) - t0)) s"; timeout "$TMO" "$@" > "$R/$name.log" 2>&1; echo "rc=$?" >> "$R/$name.log"; tail -25 "$R/$name.log"; }
+# ab NAME CMD...: CMD (a bench, with --json added) on $BASE_TAR's code and on this tree's, in turns,
+# AB_REPEATS times each. BASE_TAR: `git archive -o .ab/base.tar <commit>`, carried; it runs from
+# its own source tree with this tree's benches.
+ab() {
+  local name=$1 B=${WORK:-/tmp/gpu_session}/base i side dir; shift
+  [ -d "$B/bench" ] || { mkdir -p "$B" && tar -xf "$BASE_TAR" -C "$B" && cp bench/*.py "$B/bench/"; } || exit 1
+  for i in $(seq "${AB_REPEATS:-2}"); do for side in base new; do
+    dir=$PWD; [ "$side" = base ] && dir=$B
+    (cd "$dir" && TMO=${AB_TMO:-150} run "${name}_$side$i" "$@" --json "$R/${name}_$side$i.json")
+  done; done
+}
 for part in $parts; do case $part in
   env) TMO=150 run env python3 -m bench.env_throughput --batch 8192 65536 --steps 50 --repeats 5 --policy --reference --json "$R/env.json";;
   profile) TMO=150 run profile python3 -m bench.profile_step --envs 8192 --env-step --trace "$R/trace" --json "$R/profile.json";;
   train) TMO=240 run train python3 -m bench.train_throughput --envs 8192 32768 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train.json";;
   trainx:*) name=${part#trainx:}; flags=${name#*:}; name=${name%%:*}  # the default preset's throughput with XLA_FLAGS=FLAGS ('+' for spaces)
     XLA_FLAGS="${flags//+/ }" TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 --json "$R/train_$name.json";;
+  ab:*) name=${part#ab:}; flags=${name#*:}; name=${name%%:*}  # this tree's default-preset throughput and $BASE_TAR's, in turns
+    # (the train bench's flags FLAGS, e.g. --trace,DIR)
+    ab "$name" python3 -m bench.train_throughput --envs "${AB_ENVS:-8192}" --minibatches 32 --chunk 10 --repeats 7 ${flags//,/ };;
+  abstartup) ab startup python3 -m bench.startup --preset default --runs ${STARTUP_RUNS:-cold warm} --programs;;  # the same for start-up
+  firstcall) TMO=${FIRSTCALL_TMO:-200} run firstcall python3 -m bench.startup --preset default --runs cold warm --programs \
+      --trace-first-call "$R/firstcall_trace" --json "$R/firstcall.json";;  # the warm start's first chunk call, profiled
   trainarg:*) name=${part#trainarg:}; flags=${name#*:}; name=${name%%:*}  # the same with the bench's own flags, e.g. --optimizer,per-array
     TMO=100 run "train_$name" python3 -m bench.train_throughput --envs 8192 --minibatches 32 --chunk 2 --repeats 3 ${flags//,/ } --json "$R/train_$name.json";;
   profilearg:*) name=${part#profilearg:}; flags=${name#*:}; name=${name%%:*}  # the profile with the bench's own flags

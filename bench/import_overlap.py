@@ -1,5 +1,5 @@
 """JAX's backend started beside the imports or after them: launch to the train CLI's modules
-imported and the devices ready.
+imported, the devices ready and a first array on the device.
 
     python -m bench.import_overlap --repeats 5
 
@@ -8,7 +8,9 @@ runtime's `configure()` (the MuJoCo/MJX import, the cache) and the CLI's modules
 `jax.devices()`. "after" is that as the CLI does it (the backend starts at its first use);
 "beside" first asks for the devices on a thread, so that the backend's start (on a GPU: the CUDA
 client, its libraries and memory pool, in JAX's C++ code) can overlap the imports, and the main
-thread's first use waits for it (JAX's own lock). The two alternate, so a machine's slow minute
+thread's first use waits for it (JAX's own lock); the thread then puts a first small array on
+the device, whose first transfer sets up the host-to-device path (about 1.2 s of a GPU host's
+start, 2026-12-24). The two alternate, so a machine's slow minute
 falls on both; medians are printed. A gain here is what would put that thread into `configure()`.
 """
 
@@ -24,10 +26,14 @@ from bench.common import alternating, child_json, print_table, write_json
 CHILD = r'''
 import json, sys, time
 t0 = float(sys.argv[1])
+import numpy as np
+def first_transfer():
+    import jax
+    jax.devices()
+    jax.device_put(np.zeros(4, np.int32)).block_until_ready()
 if sys.argv[2] == "beside":
     import threading
-    import jax
-    threading.Thread(target=jax.devices, name="backend").start()
+    threading.Thread(target=first_transfer, name="backend").start()
 from icarus_jax import runtime
 runtime.configure(gl=False)
 from icarus_jax.train import cli, loop  # noqa: F401
@@ -35,7 +41,10 @@ t1 = time.time()
 import jax
 jax.devices()
 t2 = time.time()
-print("@@overlap " + json.dumps({"imports_s": t1 - t0, "devices_s": t2 - t0, "backend": jax.default_backend()}))
+jax.device_put(np.arange(4, dtype=np.int32)).block_until_ready()
+t3 = time.time()
+print("@@overlap " + json.dumps({"imports_s": t1 - t0, "devices_s": t2 - t0, "transfer_s": t3 - t0,
+                                  "backend": jax.default_backend()}))
 '''
 
 
@@ -56,8 +65,11 @@ def main() -> None:
         rows.append({"backend started": mode, "runs": len(mine),
                      "imports done s (median)": f"{statistics.median(r['imports_s'] for r in mine):.2f}",
                      "devices ready s (median)": f"{statistics.median(r['devices_s'] for r in mine):.2f}",
-                     "devices ready s (each)": " ".join(f"{r['devices_s']:.2f}" for r in mine)})
-    print(f"launch to the train CLI's imports and the devices ready ({runs[0]['backend']}), seconds since launch")
+                     "devices ready s (each)": " ".join(f"{r['devices_s']:.2f}" for r in mine),
+                     "first array on the device s (median)": f"{statistics.median(r['transfer_s'] for r in mine):.2f}",
+                     "(each)": " ".join(f"{r['transfer_s']:.2f}" for r in mine)})
+    print(f"launch to the train CLI's imports, the devices ready and a first array put on them "
+          f"({runs[0]['backend']}), seconds since launch")
     print_table(rows, list(rows[0]))
     from bench.common import device_info
     write_json(args.json, {"bench": "import_overlap", "info": device_info(), "args": vars(args), "runs": runs})

@@ -309,7 +309,8 @@ def trace_summary(trace_dir: str, top: int = 25) -> dict:
     return out
 
 
-def print_trace_summary(summary: dict) -> None:
+def print_trace_summary(summary: dict, host: bool = False) -> None:
+    """The summary's device streams; the host's events too with `host` (or when it has no device)."""
     print(f"\ntrace summary ({summary['file']})")
     if not summary["streams"]:
         print("no device streams in the trace (a CPU run): the host's events")
@@ -319,7 +320,8 @@ def print_trace_summary(summary: dict) -> None:
               f"p90 {s['gap_p90_us']:.1f} us")
         print_table([{"ms": f"{k['ms']:.3f}", "count": k["count"], "kernel": k["name"][:100]} for k in s["top"]],
                     ["ms", "count", "kernel"])
-    if not summary["streams"]:
+    if host or not summary["streams"]:
+        print("the host's events by total time (nested events count in each)")
         print_table([{"ms": f"{k['ms']:.3f}", "count": k["count"], "event": k["name"][:100]} for k in summary["host_top"]],
                     ["ms", "count", "event"])
 

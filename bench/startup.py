@@ -6,8 +6,10 @@
 Each run is a fresh `python` process running the train CLI's own `main()`, with a few of its
 functions wrapped to print a timestamp when they return: imports done, config resolved, env
 built, chunk built (its compile starts on a thread here, beside the initial state's), state
-initialized (the initial state ready), first chunk compiled (the first `chunk(ts)` call
-returned: compiled, dispatched) and first chunk done (its results ready). The process stops there unless `--full`. Runs share one fresh compilation
+initialized (the initial state ready), callbacks ready, first chunk compiled (the first `chunk(ts)`
+call returned: compiled, dispatched) and first chunk done (its results ready). The process then
+waits for the periodic evaluator's compile (evaluator compiled: a warm run finds it in the cache,
+as a second launch of a run that trained does) and stops, unless `--full`. Runs share one fresh compilation
 cache directory (`ICARUS_JAX_CACHE`): "cold" starts it empty, "warm" reuses what cold left,
 "nocache" runs with `ICARUS_JAX_NO_COMPILE_CACHE=1`.
 """
@@ -27,7 +29,7 @@ from bench.common import print_table, write_json
 
 MARK = "@@startup "
 EVENTS = ["python up", "imports done", "config resolved", "env built", "chunk built", "state initialized",
-          "first chunk compiled", "first chunk done", "exit"]
+          "callbacks ready", "first chunk compiled", "first chunk done", "evaluator compiled", "exit"]
 
 # Runs inside the child: the CLI's main() with timestamps at the stage boundaries.
 CHILD = r'''
@@ -37,6 +39,16 @@ totals = defaultdict(float)  # JAX's own compile-pipeline timers and cache count
 def mark(event):
     print("@@startup " + json.dumps({"event": event, "t": time.time(), "jax": dict(totals)}), flush=True)
 mark("python up")
+if os.environ.get("STARTUP_BESIDE") == "1":
+    # The experiment of --backend-beside: the backend started, and a first array put on the
+    # device, on a thread beside the imports (what bench.import_overlap times alone).
+    # jax (and numpy) imported here first: two threads importing numpy at once can fail.
+    import threading
+    import jax, numpy as np
+    def first_transfer():
+        jax.devices()
+        jax.device_put(np.zeros(4, np.int32)).block_until_ready()
+    threading.Thread(target=first_transfer, name="backend", daemon=True).start()
 from icarus_jax.runtime import configure
 configure()
 import jax
@@ -65,6 +77,8 @@ if os.environ.get("STARTUP_PROGRAMS") == "1":
         logger.propagate = False
 from icarus_jax.train import cli, loop
 mark("imports done")
+TRACE = os.environ.get("STARTUP_TRACE")  # a folder: profile from the env's build to the first chunk (jax.profiler)
+TRACED = [False]
 
 def after(module, name, event, block=False):
     inner = getattr(module, name)
@@ -77,8 +91,24 @@ def after(module, name, event, block=False):
     setattr(module, name, wrapped)
 
 after(cli, "config_from_args", "config resolved")
+if TRACE:  # the trace runs from here (the backend started) to the first chunk's results
+    inner_env_for = loop.env_for
+    def env_for(*a, **k):
+        if not TRACED[0]:
+            TRACED[0] = True
+            jax.profiler.start_trace(TRACE, create_perfetto_trace=True)
+            mark("trace started")
+        return inner_env_for(*a, **k)
+    loop.env_for = env_for
 after(loop, "env_for", "env built")
 after(loop, "unalias", "state initialized", block=True)  # the initial state, ready
+after(loop, "standard_callbacks", "callbacks ready")
+EVALUATORS = []  # compiled before a stopped run exits, so that a warm run finds them in the cache
+inner_ahead = loop.compile_evaluator_ahead
+def compile_evaluator_ahead(evaluator, *a, **k):
+    EVALUATORS.append(evaluator)
+    return inner_ahead(evaluator, *a, **k)
+loop.compile_evaluator_ahead = compile_evaluator_ahead
 make_chunk = loop.make_train_chunk
 def make_train_chunk(*a, **k):
     chunk = make_chunk(*a, **k)
@@ -90,7 +120,12 @@ def make_train_chunk(*a, **k):
             mark("first chunk compiled")
             jax.block_until_ready(out)
             mark("first chunk done")
+            if TRACE:
+                jax.profiler.stop_trace()
             if not FULL:
+                for evaluator in EVALUATORS:
+                    getattr(evaluator, "wait", lambda: None)()
+                mark("evaluator compiled")
                 os._exit(0)
         calls[0] += 1
         return out
@@ -106,8 +141,12 @@ sys.exit(code)
 '''
 
 
-def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool, programs: bool = False) -> dict:
+def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool, programs: bool = False,
+             trace: str | None = None, beside: bool = False) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("ICARUS_JAX_NO_COMPILE_CACHE", "JAX_COMPILATION_CACHE_DIR")}
+    env["STARTUP_BESIDE"] = "1" if beside else "0"
+    if trace:
+        env["STARTUP_TRACE"] = trace
     env["ICARUS_JAX_CACHE"] = str(cache_dir)
     env["STARTUP_FULL"] = "1" if full else "0"
     env["STARTUP_PROGRAMS"] = "1" if programs else "0"
@@ -144,16 +183,27 @@ def main() -> None:
     p.add_argument("--full", action="store_true", help="let each run train to the end")
     p.add_argument("--programs", action="store_true",
                    help="also list every program traced or compiled in 0.1 s or more: when it finished, how long it took")
+    p.add_argument("--trace-first-call", metavar="DIR",
+                   help="profile each warm run from the env's build to the first chunk's results (jax.profiler, "
+                        "every thread) into DIR/<run> and summarize it: the device's kernels, the host's longest events")
+    p.add_argument("--backend-beside", action="store_true",
+                   help="an experiment: start the backend and put a first array on the device on a thread, "
+                        "beside the imports, as the process's first act")
     p.add_argument("--json", default=None)
     p.add_argument("extra", nargs="*", help="more train CLI flags (after --), e.g. -- --num-envs 128")
     args = p.parse_args()
     cli_args = ["--preset", args.preset, *args.extra]
     cache_dir = Path(tempfile.mkdtemp(prefix="startup-cache-"))
     results = []
-    for label in args.runs:
-        r = run_once(label, cli_args, cache_dir, args.full, args.programs)
+    traces = {}
+    for i, label in enumerate(args.runs):
+        trace = os.path.join(args.trace_first_call, f"{label}{i}") if args.trace_first_call and label == "warm" else None
+        r = run_once(label, cli_args, cache_dir, args.full, args.programs, trace, args.backend_beside)
         results.append(r)
         print(f"{label}: {r['wall_s']:.1f} s, cache holds {r['cache_files']} files", flush=True)
+        if trace:
+            from bench.profile_step import trace_summary
+            traces[f"{label}{i}"] = trace_summary(trace, top=80)
     rows = []
     for ev in EVENTS:
         row = {"stage done": ev}
@@ -189,8 +239,15 @@ def main() -> None:
         print_table([{"done at s": f"{e['t']:.2f}", "started at s": f"{e['t'] - e['s']:.2f}", "what": e["what"],
                       "program": e["name"], "took s": f"{e['s']:.2f}"} for e in r["programs"]],
                     ["done at s", "started at s", "what", "program", "took s"])
+    from bench.profile_step import print_trace_summary
+    for name, summary in traces.items():
+        t = next(r for i, r in enumerate(results) if f"{r['label']}{i}" == name)["since_launch_s"]
+        print(f"\n{name}: traced from {t.get('trace started', 0):.2f} s to "
+              f"{t.get('first chunk done', 0):.2f} s since launch")
+        print_trace_summary(summary, host=True)
     from bench.common import device_info
-    write_json(args.json, {"bench": "startup", "info": device_info(), "args": vars(args), "runs": results})
+    write_json(args.json, {"bench": "startup", "info": device_info(), "args": vars(args), "runs": results,
+                           "first_call_traces": traces})
 
 
 if __name__ == "__main__":

@@ -40,7 +40,16 @@ def measure(num_envs: int, args) -> dict:
 
     median, _ = time_call(once, args.repeats)
     steps = cfg.steps_per_iteration * cfg.iterations_per_chunk
-    return {"num_envs": num_envs, "unroll": cfg.unroll_length, "minibatch": cfg.minibatch_size,
+    trace = None
+    if args.trace:  # one more call, profiled: what the device ran, kernel by kernel
+        from bench.profile_step import print_trace_summary, trace_summary
+        folder = f"{args.trace}/envs{num_envs}"
+        with jax.profiler.trace(folder, create_perfetto_trace=True):
+            once()
+        trace = trace_summary(folder)
+        print(f"{num_envs} envs: one {cfg.iterations_per_chunk}-iteration call traced in {folder}")
+        print_trace_summary(trace)
+    return {"trace": trace, "num_envs": num_envs, "unroll": cfg.unroll_length, "minibatch": cfg.minibatch_size,
             "epochs": cfg.update_epochs, "compile_s": compile_s, "steps_per_s": steps / median,
             "s_per_iteration": median / cfg.iterations_per_chunk,
             "peak_mem_MiB": (peak_memory_bytes() or 0) / 2**20 or None}
@@ -55,6 +64,8 @@ def main() -> None:
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--chunk", type=int, default=2, help="iterations per compiled call")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--trace", metavar="DIR", help="also profile one call per env count (jax.profiler) and "
+                   "summarize its kernels: count, busy share, gaps, the longest")
     add_threefry_flag(p)
     add_optimizer_flag(p)
     p.add_argument("--json", default=None)
