@@ -3,7 +3,9 @@
     python -m bench.startup                       # smoke preset, CPU-sized
     python -m bench.startup --preset default --runs cold warm nocache
 
-Each run is a fresh `python` process running the train CLI's own `main()`, with a few of its
+Each run is a fresh `python` process running the train CLI's own `main()` (after
+`runtime.start_backend()`, which `main()` calls first, so the backend starts beside the imports
+as in the CLI), with a few of its
 functions wrapped to print a timestamp when they return: imports done, config resolved, env
 built, chunk built (its compile starts on a thread here, beside the initial state's), state
 initialized (the initial state ready), callbacks ready, first chunk compiled (the first `chunk(ts)`
@@ -39,16 +41,11 @@ totals = defaultdict(float)  # JAX's own compile-pipeline timers and cache count
 def mark(event):
     print("@@startup " + json.dumps({"event": event, "t": time.time(), "jax": dict(totals)}), flush=True)
 mark("python up")
-if os.environ.get("STARTUP_BESIDE") == "1":
-    # The experiment of --backend-beside: the backend started, and a first array put on the
-    # device, on a thread beside the imports (what bench.import_overlap times alone).
-    # jax (and numpy) imported here first: two threads importing numpy at once can fail.
-    import threading
-    import jax, numpy as np
-    def first_transfer():
-        jax.devices()
-        jax.device_put(np.zeros(4, np.int32)).block_until_ready()
-    threading.Thread(target=first_transfer, name="backend", daemon=True).start()
+try:
+    from icarus_jax.runtime import start_backend
+except ImportError:  # an earlier commit's code (bench/gpu_session.sh's ab parts)
+    start_backend = lambda: None
+start_backend()  # as the CLI's main() does first: beside the imports below
 from icarus_jax.runtime import configure
 configure()
 import jax
@@ -142,9 +139,8 @@ sys.exit(code)
 
 
 def run_once(label: str, cli_args: list[str], cache_dir: Path, full: bool, programs: bool = False,
-             trace: str | None = None, beside: bool = False) -> dict:
+             trace: str | None = None) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("ICARUS_JAX_NO_COMPILE_CACHE", "JAX_COMPILATION_CACHE_DIR")}
-    env["STARTUP_BESIDE"] = "1" if beside else "0"
     if trace:
         env["STARTUP_TRACE"] = trace
     env["ICARUS_JAX_CACHE"] = str(cache_dir)
@@ -186,9 +182,6 @@ def main() -> None:
     p.add_argument("--trace-first-call", metavar="DIR",
                    help="profile each warm run from the env's build to the first chunk's results (jax.profiler, "
                         "every thread) into DIR/<run> and summarize it: the device's kernels, the host's longest events")
-    p.add_argument("--backend-beside", action="store_true",
-                   help="an experiment: start the backend and put a first array on the device on a thread, "
-                        "beside the imports, as the process's first act")
     p.add_argument("--json", default=None)
     p.add_argument("extra", nargs="*", help="more train CLI flags (after --), e.g. -- --num-envs 128")
     args = p.parse_args()
@@ -198,7 +191,7 @@ def main() -> None:
     traces = {}
     for i, label in enumerate(args.runs):
         trace = os.path.join(args.trace_first_call, f"{label}{i}") if args.trace_first_call and label == "warm" else None
-        r = run_once(label, cli_args, cache_dir, args.full, args.programs, trace, args.backend_beside)
+        r = run_once(label, cli_args, cache_dir, args.full, args.programs, trace)
         results.append(r)
         print(f"{label}: {r['wall_s']:.1f} s, cache holds {r['cache_files']} files", flush=True)
         if trace:

@@ -26,6 +26,12 @@
   training and export commands draw nothing, so `configure(gl=False)` imports MuJoCo with
   `MUJOCO_GL=disable` (then unsets it again): no child at start-up, whose output a Ctrl-C or a
   kill at that moment would turn into a stray traceback. A `MUJOCO_GL` the user set is kept.
+
+`start_backend()`, called by the training CLI before `configure()`, starts JAX's backend on a
+thread and puts a first small array on the device there, while the main thread imports MuJoCo,
+MJX, Brax and the rest: on a GPU host the backend's start and the first host-to-device transfer
+(which sets up that path) took about 2 s that the imports now hide (one H200, 2026-12-24:
+launch to a first array on the device 4.94 s against 6.99 s, `bench.import_overlap`).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import contextlib
 import io
 import os
 import sys
+import threading
 from pathlib import Path
 
 NO_CACHE_ENV = "ICARUS_JAX_NO_COMPILE_CACHE"
@@ -49,6 +56,30 @@ def default_cache_dir() -> Path:
         return Path(os.environ[CACHE_DIR_ENV]).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "icarus_jax" / "xla"
+
+
+_BACKEND: list[threading.Thread] = []
+
+
+def start_backend() -> None:
+    """Start JAX's backend and put a first array on the default device, on a thread (see the
+    module docstring); the main thread's first use waits for it (JAX's own lock). Once per
+    process. Any error is left to that first use to report. The thread is not a daemon, so a
+    process that exits at once (a bad flag) still lets it finish first."""
+    if _BACKEND:
+        return
+    # jax and numpy are imported here, not on the thread: two threads importing numpy at once can fail.
+    import jax
+    import numpy as np
+
+    def first_transfer():
+        try:
+            jax.device_put(np.zeros(4, np.int32)).block_until_ready()
+        except Exception:
+            pass
+
+    _BACKEND.append(threading.Thread(target=first_transfer, name="icarus-backend"))
+    _BACKEND[0].start()
 
 
 def configure(compile_cache: bool = True, gl: bool = True) -> Path | None:

@@ -11,7 +11,7 @@ from typing import Any, Sequence
 
 from icarus_jax.config import PRESETS, TrainConfig, resolve_for_backend
 from icarus_jax.errors import ConfigError
-from icarus_jax.runtime import configure
+from icarus_jax.runtime import configure, start_backend
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
@@ -132,6 +132,7 @@ def config_from_args(args: argparse.Namespace, backend: str) -> TrainConfig:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    start_backend()  # beside the imports below (icarus_jax.runtime)
     configure(gl=False)  # compilation cache, quiet MJX import (no OpenGL): before anything compiles or imports mujoco
     from icarus_jax.checkpoint import CheckpointError
     from icarus_jax.progress import MetricsError
