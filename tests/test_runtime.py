@@ -165,3 +165,34 @@ print(int((fake == np.concatenate([x1 + np.uint32(0x12345678), x2 ^ np.uint32(0x
     out = _run(["-c", code], _env(tmp_path))
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[-2:] == ["1", "1"]
+
+
+_BACKEND_PROBE = r"""
+import json, sys
+from icarus_jax import runtime
+from icarus_jax.train import cli
+seen = {}
+def start_backend():
+    seen["mjx_imported_before"] = "mujoco.mjx" in sys.modules
+    runtime.start_backend()
+    seen["started"] = [t.name for t in runtime._BACKEND]
+cli.start_backend = start_backend
+code = cli.main(sys.argv[1:])
+runtime._BACKEND[0].join()
+runtime.start_backend()  # once per process: no second thread
+seen.update(code=code, threads=len(runtime._BACKEND), alive=runtime._BACKEND[0].is_alive())
+print(json.dumps(seen))
+"""
+
+
+def test_the_train_command_starts_the_backend_on_a_thread_before_its_imports(tmp_path):
+    """The backend's thread starts before MuJoCo and MJX are imported (so that it overlaps those
+    imports), once per process, and a command refused at once (a bad value: exit 2) still exits
+    cleanly with it."""
+    out = _run(["-c", _BACKEND_PROBE, "--preset", "smoke", "--num-envs", "0", "--out", str(tmp_path / "r")],
+               _env(tmp_path))
+    assert out.returncode == 0, out.stderr
+    seen = json.loads(out.stdout.strip().splitlines()[-1])
+    assert seen["mjx_imported_before"] is False
+    assert seen["started"] == ["icarus-backend"] and seen["threads"] == 1 and seen["alive"] is False
+    assert seen["code"] == 2 and "num_envs" in out.stderr
