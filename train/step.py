@@ -82,13 +82,16 @@ def make_optimizer(config: TrainConfig, flat: bool = True) -> optax.GradientTran
     return optax.flatten(chain) if flat else chain
 
 
+def _is_params(x) -> bool:
+    return isinstance(x, Params)
+
+
 def flat_opt_state(tree_state: optax.OptState) -> optax.OptState:
     """`make_optimizer(config, flat=False)`'s state as `make_optimizer(config)`'s: every
     per-parameter tree in it (Adam's moments) raveled the way the flat optimizer ravels the
     parameters. The same optimizer, so training goes on exactly as it would have."""
-    is_params = lambda x: isinstance(x, Params)  # noqa: E731
-    leaves, treedef = jax.tree_util.tree_flatten(tree_state, is_leaf=is_params)
-    return jax.tree_util.tree_unflatten(treedef, [ravel_pytree(x)[0] if is_params(x) else x for x in leaves])
+    leaves, treedef = jax.tree_util.tree_flatten(tree_state, is_leaf=_is_params)
+    return jax.tree_util.tree_unflatten(treedef, [ravel_pytree(x)[0] if _is_params(x) else x for x in leaves])
 
 
 def build(config: TrainConfig, env: RacingEnv) -> tuple[Networks, optax.GradientTransformation]:
@@ -195,8 +198,7 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
 
 def _holds_params(opt_state: optax.OptState) -> bool:
     """Whether an optimizer state keeps trees shaped like the parameters (the per-array layout)."""
-    is_params = lambda x: isinstance(x, Params)  # noqa: E731
-    return any(is_params(x) for x in jax.tree_util.tree_leaves(opt_state, is_leaf=is_params))
+    return any(_is_params(x) for x in jax.tree_util.tree_leaves(opt_state, is_leaf=_is_params))
 
 
 def make_ppo_update(config: TrainConfig, nets: Networks, optimizer: optax.GradientTransformation
