@@ -6,12 +6,12 @@ imported, the devices ready and a first array on the device.
 Each run is a fresh `python` process doing what the train CLI does before its config: the
 runtime's `configure()` (the MuJoCo/MJX import, the cache) and the CLI's modules, then
 `jax.devices()`. "after" is that as the CLI does it (the backend starts at its first use);
-"beside" first asks for the devices on a thread, so that the backend's start (on a GPU: the CUDA
-client, its libraries and memory pool, in JAX's C++ code) can overlap the imports, and the main
-thread's first use waits for it (JAX's own lock); the thread then puts a first small array on
-the device, whose first transfer sets up the host-to-device path (about 1.2 s of a GPU host's
-start, 2026-12-24). The two alternate, so a machine's slow minute
-falls on both; medians are printed. A gain here is what would put that thread into `configure()`.
+"beside" first calls `runtime.start_backend()`, as the train CLI now does: a thread starts the
+backend (on a GPU: the CUDA client, its libraries and memory pool, in JAX's C++ code) and puts a
+first small array on the device, whose first transfer sets up the host-to-device path (about
+1.2 s of a GPU host's start, 2026-12-24), so both can overlap the imports; the main thread's
+first use waits for it (JAX's own lock). The two alternate, so a machine's slow minute falls on
+both; medians are printed.
 """
 
 from __future__ import annotations
@@ -27,14 +27,9 @@ CHILD = r'''
 import json, sys, time
 t0 = float(sys.argv[1])
 import numpy as np
-def first_transfer():
-    import jax
-    jax.devices()
-    jax.device_put(np.zeros(4, np.int32)).block_until_ready()
-if sys.argv[2] == "beside":
-    import threading
-    threading.Thread(target=first_transfer, name="backend").start()
 from icarus_jax import runtime
+if sys.argv[2] == "beside":  # what the train CLI does first
+    runtime.start_backend()
 runtime.configure(gl=False)
 from icarus_jax.train import cli, loop  # noqa: F401
 t1 = time.time()

@@ -188,7 +188,7 @@ def main() -> None:
     cli_args = ["--preset", args.preset, *args.extra]
     cache_dir = Path(tempfile.mkdtemp(prefix="startup-cache-"))
     results = []
-    traces = {}
+    traces = {}  # run name -> (its result, its trace summary)
     for i, label in enumerate(args.runs):
         trace = os.path.join(args.trace_first_call, f"{label}{i}") if args.trace_first_call and label == "warm" else None
         r = run_once(label, cli_args, cache_dir, args.full, args.programs, trace)
@@ -196,7 +196,7 @@ def main() -> None:
         print(f"{label}: {r['wall_s']:.1f} s, cache holds {r['cache_files']} files", flush=True)
         if trace:
             from bench.profile_step import trace_summary
-            traces[f"{label}{i}"] = trace_summary(trace, top=80)
+            traces[f"{label}{i}"] = (r, trace_summary(trace, top=80))
     rows = []
     for ev in EVENTS:
         row = {"stage done": ev}
@@ -233,14 +233,14 @@ def main() -> None:
                       "program": e["name"], "took s": f"{e['s']:.2f}"} for e in r["programs"]],
                     ["done at s", "started at s", "what", "program", "took s"])
     from bench.profile_step import print_trace_summary
-    for name, summary in traces.items():
-        t = next(r for i, r in enumerate(results) if f"{r['label']}{i}" == name)["since_launch_s"]
+    for name, (r, summary) in traces.items():
+        t = r["since_launch_s"]
         print(f"\n{name}: traced from {t.get('trace started', 0):.2f} s to "
               f"{t.get('first chunk done', 0):.2f} s since launch")
         print_trace_summary(summary, host=True)
     from bench.common import device_info
     write_json(args.json, {"bench": "startup", "info": device_info(), "args": vars(args), "runs": results,
-                           "first_call_traces": traces})
+                           "first_call_traces": {name: summary for name, (_, summary) in traces.items()}})
 
 
 if __name__ == "__main__":
