@@ -598,9 +598,10 @@ def test_the_periodic_evaluator_compiles_after_its_signal_and_side_by_side(monke
     waiting = make(parallel=True, after=signal)
     waiting._thread.join(timeout=0.5)
     assert waiting._thread.is_alive() and threads == []  # nothing compiles before the signal
+    assert not waiting.ready()  # the loop would not start an evaluation ahead of a chunk yet
     signal.set()
     waiting.wait()
-    assert waiting._compiled is not None and waiting.compile_s > 0
+    assert waiting._compiled is not None and waiting.compile_s > 0 and waiting.ready()
     assert len(threads) == 2 and len(set(threads)) == 2  # one thread per rollout
     threads.clear()
     one = make(parallel=False)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -126,7 +126,15 @@ class PeriodicEvaluator:
             err, self._error = self._error, None
             raise err
 
-    def __call__(self, params) -> dict | list[dict]:
+    def ready(self) -> bool:
+        """Whether the compile is done, so that an evaluation started now does not wait for it."""
+        return self._compiled is not None and (self._thread is None or not self._thread.is_alive())
+
+    def start(self, params) -> Callable[[], dict | list[dict]]:
+        """Put an evaluation of `params` on the device (waiting for the compile first, if it is
+        not done) and return the function that waits for its results and builds the documents.
+        The training loop starts it before the next chunk, so that the device runs the two back
+        to back while the host reads the results."""
         if self._compiled is None:
             self.compile_async(params)
         self.wait()
@@ -134,16 +142,24 @@ class PeriodicEvaluator:
         # may be replicated over a mesh).
         params = jax.device_put(params, jax.devices()[0])
         t0 = time.perf_counter()
-        raws = [jax.device_get(self._compiled[name](params, base + jnp.arange(self.episodes, dtype=jnp.uint32)))
+        outs = [self._compiled[name](params, base + jnp.arange(self.episodes, dtype=jnp.uint32))
                 for name, base in self.sets]
-        run_s = time.perf_counter() - t0
-        compile_s = 0.0 if self._compile_reported else float(self.compile_s or 0.0)
-        self._compile_reported = True
-        timing = {"compile_s": compile_s, "run_s": run_s}
-        if self.n_seeds is None:
-            return self._document(raws, timing)
-        return [self._document([jax.tree_util.tree_map(lambda x: x[k], raw) for raw in raws], timing)
-                for k in range(self.n_seeds)]
+
+        def finish() -> dict | list[dict]:
+            raws = jax.device_get(outs)
+            run_s = time.perf_counter() - t0
+            compile_s = 0.0 if self._compile_reported else float(self.compile_s or 0.0)
+            self._compile_reported = True
+            timing = {"compile_s": compile_s, "run_s": run_s}
+            if self.n_seeds is None:
+                return self._document(raws, timing)
+            return [self._document([jax.tree_util.tree_map(lambda x: x[k], raw) for raw in raws], timing)
+                    for k in range(self.n_seeds)]
+
+        return finish
+
+    def __call__(self, params) -> dict | list[dict]:
+        return self.start(params)()
 
     def _document(self, raws, timing) -> dict:
         results = [summarize(raw, course=name, seed_base=base, max_steps=self.max_steps,

@@ -354,28 +354,46 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
         compile_evaluator_ahead(evaluator, params_like)
         compile_ahead = False
     with _StopFlag() as stop:
-        while chunks_done < n_chunks:
-            t0 = time.monotonic()
-            new_ts, metrics = chunk(ts)
-            if compile_ahead:
-                # A small host: once the step is compiled and the first chunk dispatched, so the
-                # two compiles do not share its cores and delay the first iteration.
-                compile_evaluator_ahead(evaluator, params_like)
-                compile_ahead = False
+        # One chunk is always in flight: the next one is dispatched as soon as this one's
+        # metrics pass the health check, and the device runs it while the host reports this
+        # one (metrics, logs, evaluation documents, best/, checkpoints). On one H200 the host's
+        # work between chunks had left the device idle for about a tenth of the run.
+        t0 = time.monotonic()
+        in_flight = chunk(ts) if chunks_done < n_chunks else None
+        if in_flight is not None and compile_ahead:
+            # A small host: once the step is compiled and the first chunk dispatched, so the
+            # two compiles do not share its cores and delay the first iteration.
+            compile_evaluator_ahead(evaluator, params_like)
+        while in_flight is not None:
+            new_ts, metrics = in_flight
+            in_flight = None
             metrics = jax.device_get(metrics)
             if compile_s is None:
                 compile_s = time.monotonic() - t0
             _check_health(metrics, chunks_done, chunk_len, hooks_per_run, run_dirs, sweep)
-            ts = new_ts
             chunks_done += 1
-            it_end = int(np.max(np.asarray(ts.iteration)))
-            steps_end = float(np.max(np.asarray(ts.env_steps)))
+            it_end = int(np.max(np.asarray(new_ts.iteration)))
+            steps_end = float(np.max(np.asarray(new_ts.env_steps)))
             wall = wall_offset + time.monotonic() - t_start
             final = chunks_done == n_chunks
+            # Read once per chunk: a stop asked for while the next chunk runs ends the run after
+            # that chunk, with its checkpoint.
+            stopping = stop.signal is not None
+            evaluate = evaluator is not None and bool(config.eval_every_chunks) and (
+                chunks_done % config.eval_every_chunks == 0 or final)
+            ts, results = new_ts, None
+            if not (final or stopping):
+                # The next chunk donates its input: what this chunk's reports read (the state for
+                # checkpoints, best/ and callbacks; the evaluated parameters) is a copy.
+                ts = unalias(new_ts)
+                if evaluate and getattr(evaluator, "ready", lambda: False)():
+                    results = evaluator.start(ts.params)  # on the device before the next chunk
+                in_flight = chunk(new_ts)
             evals = None
-            if evaluator is not None and config.eval_every_chunks and (
-                    chunks_done % config.eval_every_chunks == 0 or final):
-                evals = evaluator(ts.params)
+            if evaluate:
+                # Not compiled yet (or not a PeriodicEvaluator): after the next chunk, which
+                # trains while this waits for the compile.
+                evals = results() if results is not None else evaluator(ts.params)
                 evals = evals if sweep else [evals]
             host = _HostCopy(ts) if sweep else None
             for k, (hooks, run_dir) in enumerate(zip(hooks_per_run, run_dirs)):
@@ -385,14 +403,13 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
                 cm = chunk_metrics(
                     run_metrics, iteration=it_end, env_steps=steps_end,
                     steps_per_iteration=config.steps_per_iteration, wall_s=wall, chunk=chunks_done,
-                    final=final, stopping=stop.signal is not None,
+                    final=final, stopping=stopping,
                     state_fn=(lambda k=k: host.seed(k)) if sweep else (lambda: ts),
                     extra=None if seeds is None else {"seed": seeds[k]})
                 for hook in hooks:
                     hook(steps_end, cm, doc)
-            if stop.signal is not None and not final:
+            if stopping and not final:
                 stopped_by = signal.Signals(stop.signal).name
-                break
     return ts, {"wall_s": time.monotonic() - t_start, "compile_and_first_chunk_s": compile_s,
                 "stopped_by": stopped_by}
 
