@@ -12,7 +12,8 @@
 #   training throughput (8192 envs, 32 minibatches) with XLA_FLAGS=XLAFLAGS (its own process; '+' for spaces), and
 #   startupx:NAME:XLAFLAGS, the start-up bench's cold run (STARTUP_RUNS for others) with them and its program list;
 #   ab:NAME:FLAGS, the default preset's throughput of this tree against $BASE_TAR's (an earlier commit), in turns,
-#   and abstartup, the start-up bench the same way;
+#   and abstartup, the start-up bench the same way; abrun:NAME:FLAGS, the training command (`python -m icarus_jax.train
+#   --no-progress FLAGS`) the same way, each run's loop time and env steps per second from its results.json;
 #   trainarg:NAME:ARGS and
 #   profilearg:NAME:ARGS, that throughput and the profile with the benches' own flags ARGS (e.g.
 #   trainarg:perarray:--optimizer,per-array). Every run or sweep NAME
@@ -70,6 +71,14 @@ for part in $parts; do case $part in
   ab:*) name=${part#ab:}; flags=${name#*:}; name=${name%%:*}  # this tree's default-preset throughput and $BASE_TAR's, in turns
     # (the train bench's flags FLAGS, e.g. --trace,DIR)
     ab "$name" python3 -m bench.train_throughput --envs "${AB_ENVS:-8192}" --minibatches 32 --chunk 10 --repeats 7 ${flags//,/ };;
+  abrun:*) name=${part#abrun:}; flags=${name#*:}; name=${name%%:*}  # one training command on $BASE_TAR's code and this tree's, in turns
+    B=${WORK:-/tmp/gpu_session}/base; [ -d "$B/bench" ] || { mkdir -p "$B" && tar -xf "$BASE_TAR" -C "$B" && cp bench/*.py "$B/bench/"; } || exit 1
+    for i in $(seq "${AB_REPEATS:-2}"); do for side in base new; do
+      dir=$PWD; [ "$side" = base ] && dir=$B
+      (cd "$dir" && TMO=${RUN_TMO:-200} run "${name}_$side$i" python3 -m icarus_jax.train --out "$R/${name}_$side$i" --no-progress ${flags//,/ })
+      python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[2], 'loop', round(r['wall_s'], 2), 's, env steps/s', round(r['env_steps_per_s']), ', first chunk', round(r['compile_and_first_chunk_s'], 2), 's')" \
+        "$R/${name}_$side$i/results.json" "${name}_$side$i" | tee -a "$R/$name.ab"
+    done; done;;
   abstartup) ab startup python3 -m bench.startup --preset default --runs ${STARTUP_RUNS:-cold warm} --programs;;  # the same for start-up
   firstcall) TMO=${FIRSTCALL_TMO:-200} run firstcall python3 -m bench.startup --preset default --runs cold warm --programs \
       --trace-first-call "$R/firstcall_trace" --json "$R/firstcall.json";;  # the warm start's first chunk call, profiled
