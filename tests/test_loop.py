@@ -46,6 +46,7 @@ class Recorder:
 
     def __init__(self):
         self.events: list[tuple] = []
+        self.kept: list = []  # every report's metrics, read again after the run
         self.stop_at_report: int | None = None
         self.flag = None
 
@@ -60,6 +61,7 @@ class Recorder:
         assert int(state.iteration) == int(metrics["iteration"])
         np.testing.assert_array_equal(np.asarray(state.params), np.full(2, metrics["iteration"], np.float32))
         self.events.append(("report", metrics.chunk, metrics.final, metrics.stopping, eval_result))
+        self.kept.append(metrics)
         if self.stop_at_report == metrics.chunk:
             self.flag.signal = signal.SIGTERM
 
@@ -106,6 +108,8 @@ def test_the_next_chunk_is_dispatched_before_this_chunks_reports(monkeypatch, tm
     assert [e[2] for e in rec.events if e[0] == "report"] == [False] * 4 + [True]
     assert int(ts.iteration) == 5 * CHUNK_LEN and run["stopped_by"] is None
     np.testing.assert_array_equal(np.asarray(ts.params), np.full(2, 5 * CHUNK_LEN, np.float32))
+    # A report kept by a callback still holds its own chunk's state after the run.
+    assert [int(m.state.iteration) for m in rec.kept] == [CHUNK_LEN * c for c in range(1, 6)]
 
 
 def test_an_evaluation_is_put_on_the_device_before_the_next_chunk_and_reads_this_chunks_parameters(monkeypatch, tmp_path):

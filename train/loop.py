@@ -1,7 +1,7 @@
 """The thin host loop: compiled chunks of training, and between them the callbacks (progress,
 logs, checkpoints, best/; see train/hooks.py), periodic Track Alpha evaluation compiled ahead of
-time, and a clean stop on SIGINT/SIGTERM. `run_chunks` drives one run or a seed sweep
-(train/sweep.py) alike."""
+time, and a clean stop on SIGINT/SIGTERM. The callbacks of one chunk run while the device trains
+the next. `run_chunks` drives one run or a seed sweep (train/sweep.py) alike."""
 
 from __future__ import annotations
 
@@ -404,7 +404,7 @@ def run_chunks(config: TrainConfig, chunk, ts: TrainState, evaluator, hooks_per_
                     run_metrics, iteration=it_end, env_steps=steps_end,
                     steps_per_iteration=config.steps_per_iteration, wall_s=wall, chunk=chunks_done,
                     final=final, stopping=stopping,
-                    state_fn=(lambda k=k: host.seed(k)) if sweep else (lambda: ts),
+                    state_fn=(lambda k=k: host.seed(k)) if sweep else (lambda s=ts: s),
                     extra=None if seeds is None else {"seed": seeds[k]})
                 for hook in hooks:
                     hook(steps_end, cm, doc)
