@@ -175,6 +175,8 @@ def test_sigterm_saves_and_resume_finishes(tmp_path):
     assert results["status"] == "interrupted"
     stopped_at = results["iteration"]
     assert 0 < stopped_at < 200
+    # the stop's own checkpoint (the cadence alone would save none before iteration 2,000)
+    assert (run / "checkpoints" / str(stopped_at)).is_dir(), sorted(p.name for p in (run / "checkpoints").iterdir())
     # the policy of the interrupted run is loadable
     policy_fn, params, meta = load_policy(run / "policy")
     assert policy_fn(params, jnp.zeros((73,))).shape == (4,)
