@@ -16,7 +16,7 @@ from icarus_jax.config import PRESETS, TrainConfig
 from icarus_jax.envs import StageConfig, make_env
 from icarus_jax.train.gae import compute_gae
 from icarus_jax.train.losses import Batch, ppo_loss
-from icarus_jax.train.networks import LOG_STD_MAX, LOG_STD_MIN, Params, project_log_std, squashed_log_prob
+from icarus_jax.train.networks import LOG_STD_MAX, LOG_STD_MIN, Params, squashed_log_prob
 from icarus_jax.train.step import flat_opt_state, init_sweep_state, init_train_state, make_optimizer, make_train_chunk
 
 
@@ -110,8 +110,6 @@ def test_the_log_std_is_held_inside_its_bounds_where_it_has_a_gradient():
 
     for raw, grad in ((-0.5, 1.0), (LOG_STD_MAX, 0.5), (0.4, 0.0)):
         assert float(jax.grad(loss)(jnp.array([raw]), raw)[0]) == pytest.approx(grad, abs=1e-6)
-    out = project_log_std(Params(policy={}, value={}, log_std=jnp.array([0.4, -0.2, -7.0])))
-    np.testing.assert_array_equal(np.asarray(out.log_std), np.array([LOG_STD_MAX, -0.2, LOG_STD_MIN], np.float32))
 
 
 def test_the_optimizer_is_clip_then_adam_by_hand_in_either_layout():
@@ -148,7 +146,7 @@ def test_the_update_takes_the_steps_of_a_minibatch_loop_written_out():
     drawn from the split key, per minibatch the loss's gradient, the optimizer on the parameter
     tree, the update added leaf by leaf and the log-std clipped to its bounds. The parameters and
     every step's loss parts (epochs x minibatches) agree; a log-std pushed past its cap is held
-    there, as by `project_log_std`."""
+    there."""
     from icarus_jax.train.policy import ACTION_SIZE, OBS_SIZE, networks_for
     from icarus_jax.train.step import make_ppo_update
 
@@ -177,7 +175,8 @@ def test_the_update_takes_the_steps_of_a_minibatch_loop_written_out():
             mb = jax.tree_util.tree_map(lambda x: x[idx], batch)
             (_, aux), grads = jax.value_and_grad(ppo_loss, has_aux=True)(p, nets, mb, **loss_kw)
             updates, state = opt.update(grads, state, p)
-            p = project_log_std(jax.tree_util.tree_map(lambda a, u: a + u, p, updates))
+            p = jax.tree_util.tree_map(lambda a, u: a + u, p, updates)
+            p = p.replace(log_std=jnp.clip(p.log_std, LOG_STD_MIN, LOG_STD_MAX))  # back inside its bounds
             row.append({**aux, "grad_norm": np.sqrt(sum(float(jnp.sum(g ** 2)) for g in jax.tree_util.tree_leaves(grads)))})
         parts.append(row)
     for a, b in zip(jax.tree_util.tree_leaves(got_params), jax.tree_util.tree_leaves(p)):

@@ -29,16 +29,6 @@ def bounded_log_std(params: "Params") -> jax.Array:
     return jnp.clip(params.log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
-def project_log_std(params: "Params") -> "Params":
-    """The parameters with the log-std moved back inside its bounds, after each optimizer step.
-
-    The clip in `bounded_log_std` has no gradient past a bound, so a parameter that had stepped
-    past the cap could never lower the std again: the 400M-step GPU default ended with every std
-    pinned there (parameter +0.0008), whatever the entropy coefficient of a later fine-tune. Held
-    inside, the parameter keeps a gradient (half of it exactly at a bound)."""
-    return params.replace(log_std=bounded_log_std(params))
-
-
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int

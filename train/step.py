@@ -214,8 +214,12 @@ def make_ppo_update(config: TrainConfig, nets: Networks, optimizer: optax.Gradie
 
     def update(params: Params, opt_state: optax.OptState, key: jax.Array, batch: Batch):
         theta, unravel = ravel_pytree(params)
-        # The log-std's place in the vector (leaves in ravel_pytree's order), for the same clip
-        # as `project_log_std` on its slice.
+        # After each step the log-std is moved back inside its bounds, on its slice of the vector
+        # (its place found from ravel_pytree's leaf order). The clip in `bounded_log_std` has no
+        # gradient past a bound, so a parameter that had stepped past the cap could never lower
+        # the std again: the 400M-step GPU default ended with every std pinned there (parameter
+        # +0.0008), whatever the entropy coefficient of a later fine-tune. Held inside, the
+        # parameter keeps a gradient (half of it exactly at a bound).
         marks = params.replace(policy=jax.tree_util.tree_map(lambda x: np.zeros(x.shape, bool), params.policy),
                                value=jax.tree_util.tree_map(lambda x: np.zeros(x.shape, bool), params.value),
                                log_std=np.ones(params.log_std.shape, bool))
