@@ -237,10 +237,9 @@ def main() -> None:
         r["ms_per_call"], r["ms_per_iter"] = ms, ms * r["calls_per_iter"]
     whole = fused_ms / args.chunk
     if args.trace:
-        with jax.profiler.trace(args.trace, create_perfetto_trace=True):
-            fused()
+        summary = profile_call(args.trace, fused)
         print(f"trace of one {args.chunk}-iteration chunk in {args.trace} (tensorboard --logdir {args.trace})")
-        print_trace_summary(trace_summary(args.trace))
+        print_trace_summary(summary)
 
     for r in rows:
         r["share"] = f"{100 * r['ms_per_iter'] / whole:.1f}%"
@@ -261,6 +260,14 @@ def main() -> None:
           "(reset is a check, inside env logic today; with --env-step, env step ~ physics + env logic)")
     write_json(args.json, {"bench": "profile_step", "info": info, "args": vars(args),
                            "config": cfg.to_json(), "rows": rows})
+
+
+def profile_call(trace_dir: str, fn: Callable[[], Any], top: int = 25) -> dict:
+    """`fn()` once under JAX's profiler (a Perfetto trace in `trace_dir`), and its `trace_summary`."""
+    import jax
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        fn()
+    return trace_summary(trace_dir, top)
 
 
 def trace_summary(trace_dir: str, top: int = 25) -> dict:

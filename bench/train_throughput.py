@@ -42,11 +42,9 @@ def measure(num_envs: int, args) -> dict:
     steps = cfg.steps_per_iteration * cfg.iterations_per_chunk
     trace = None
     if args.trace:  # one more call, profiled: what the device ran, kernel by kernel
-        from bench.profile_step import print_trace_summary, trace_summary
+        from bench.profile_step import print_trace_summary, profile_call
         folder = f"{args.trace}/envs{num_envs}"
-        with jax.profiler.trace(folder, create_perfetto_trace=True):
-            once()
-        trace = trace_summary(folder)
+        trace = profile_call(folder, once)
         print(f"{num_envs} envs: one {cfg.iterations_per_chunk}-iteration call traced in {folder}")
         print_trace_summary(trace)
     return {"trace": trace, "num_envs": num_envs, "unroll": cfg.unroll_length, "minibatch": cfg.minibatch_size,
