@@ -34,8 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # with a checkpoint every chunk of 2 iterations and the two newest kept.
 STEPS_PER_IT = 16 * 8
 ITERS = 24
+ITERS_PER_CHUNK = 2
 TINY = ["--preset", "smoke", "--num-envs", "16", "--unroll-length", "8", "--num-minibatches", "2",
-        "--update-epochs", "1", "--hidden", "32,32", "--iterations-per-chunk", "2",
+        "--update-epochs", "1", "--hidden", "32,32", "--iterations-per-chunk", str(ITERS_PER_CHUNK),
         "--checkpoint-every-chunks", "1", "--keep-checkpoints", "2", "--eval-every-chunks", "0"]
 
 # The CLI in a fresh interpreter, with the compilation cache of this test session.
@@ -117,11 +118,12 @@ def _save_in_progress(ck: Path, before: set[str]) -> bool:
                for n in names)
 
 
-def _new_sealed_step(ck: Path, before: set[str]) -> bool:
+def _newest_sealed_step(ck: Path) -> int:
+    """The newest step sealed by its checksums (-1 for none)."""
     try:
-        return any(n.isdigit() and n not in before and (ck / n / CHECKSUMS).exists() for n in os.listdir(ck))
+        return max((int(n) for n in os.listdir(ck) if n.isdigit() and (ck / n / CHECKSUMS).exists()), default=-1)
     except FileNotFoundError:
-        return False
+        return -1
 
 
 def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_path):
@@ -156,6 +158,7 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_p
             proc = subprocess.Popen(_cli_cmd(*args, "--no-progress"), cwd=ROOT, stdout=log_file,
                                     stderr=subprocess.STDOUT)
         before = set(os.listdir(ck)) if ck.exists() else set()
+        sealed_before = _newest_sealed_step(ck)
         start = time.monotonic()
         delay, settle, sealed_at = rng.uniform(0.2, startup_s), rng.uniform(0.0, 1.0), None
         while proc.poll() is None and kind != "finish":
@@ -168,9 +171,13 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_p
                 if kind == "save":
                     break
             if kind == "training":
-                if sealed_at is None and _new_sealed_step(ck, before):
+                sealed = _newest_sealed_step(ck)
+                if sealed_at is None and sealed > sealed_before:
                     sealed_at = now
-                if sealed_at is not None and now - sealed_at >= settle:
+                # A random moment of training after a new checkpoint, at the latest when the next
+                # one is sealed: a tiny chunk takes milliseconds, and a whole settle of training
+                # could leave the run finished before the last kill (it then ends on its own).
+                if sealed_at is not None and (now - sealed_at >= settle or sealed >= sealed_before + 2 * ITERS_PER_CHUNK):
                     break
             assert now - start < 300, f"kill {n} ({kind}): the moment never came"
             time.sleep(0.002)
