@@ -160,7 +160,7 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_p
         before = set(os.listdir(ck)) if ck.exists() else set()
         sealed_before = _newest_sealed_step(ck)
         start = time.monotonic()
-        delay, settle, sealed_at = rng.uniform(0.2, startup_s), rng.uniform(0.0, 1.0), None
+        delay, settle, sealed_at = rng.uniform(0.2, startup_s), rng.uniform(0.0, 0.5), None
         while proc.poll() is None and kind != "finish":
             now = time.monotonic()
             if kind == "startup" and now - start >= delay:
@@ -175,8 +175,8 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_p
                 if sealed_at is None and sealed > sealed_before:
                     sealed_at = now
                 # A random moment of training after a new checkpoint, at the latest when the next
-                # one is sealed: a tiny chunk takes milliseconds, and a whole settle of training
-                # could leave the run finished before the last kill (it then ends on its own).
+                # one is sealed: a tiny chunk and its save take about 0.2 s, and the run must not
+                # finish before the last kill (that process would then end on its own).
                 if sealed_at is not None and (now - sealed_at >= settle or sealed >= sealed_before + 2 * ITERS_PER_CHUNK):
                     break
             assert now - start < 300, f"kill {n} ({kind}): the moment never came"
@@ -190,7 +190,8 @@ def test_sigkill_at_ten_random_moments_then_resume_is_exact(reference_run, tmp_p
             inside_save += in_save
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(timeout=60)
-            print(f"kill {n} ({kind}) after {time.monotonic() - start:.1f} s{', inside a save' if in_save else ''}")
+            print(f"kill {n} ({kind}) after {time.monotonic() - start:.1f} s, newest checkpoint "
+                  f"{_newest_sealed_step(ck)}{', inside a save' if in_save else ''}")
         outputs.append(log_path.read_text())
     final, everything = outputs[-1], "\n".join(outputs)
     assert proc.returncode == 0 and "finished" in final, final
