@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from icarus_jax.runfiles import DiskError, disk_error, verify_checksums, write_checksums
@@ -37,8 +36,9 @@ def to_saveable(tree) -> tuple[dict[str, Any], dict[str, Any]]:
     shapes, dtypes) that restoring checks against the template."""
     paths, leaves = _leaves_with_paths(tree)
     items, manifest = {}, []
-    for i, (path, leaf) in enumerate(zip(paths, leaves)):
-        arr = jnp.asarray(leaf)
+    # One transfer for the host's leaves (a sweep's seeds are saved from a host copy):
+    # jnp.asarray of a NumPy array compiles a program per shape, 53 of them for a TrainState.
+    for i, (path, arr) in enumerate(zip(paths, jax.device_put(leaves))):
         manifest.append({"path": path, "shape": list(arr.shape), "dtype": str(arr.dtype)})
         if arr.size:
             items[f"leaf_{i:05d}"] = arr
@@ -49,10 +49,11 @@ def from_saveable(items: dict[str, Any], manifest: dict[str, Any], template):
     """Rebuild a pytree shaped like `template` from `to_saveable`'s output, checking the match."""
     check_manifest(manifest, template)
     _, leaves = _leaves_with_paths(template)
-    # Through the host: restored arrays would be committed to a device, unlike the ones training
-    # makes, and the first chunk after a resume would then be lowered twice.
-    out = [jnp.asarray(np.asarray(items[f"leaf_{i:05d}"])) if np.size(leaf) else jnp.asarray(leaf)
-           for i, leaf in enumerate(leaves)]
+    # Through the host, then one uncommitted transfer: restored arrays committed to a device,
+    # unlike the ones training makes, would have the first chunk after a resume lowered twice;
+    # jnp.asarray would compile a program per leaf shape.
+    out = jax.device_put([np.asarray(items[f"leaf_{i:05d}"]) if np.size(leaf) else np.asarray(leaf)
+                          for i, leaf in enumerate(leaves)])
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), out)
 
 

@@ -123,6 +123,40 @@ def test_incompatible_checkpoint_is_refused(tmp_path):
         train(other, run, resume=True, show_progress=False)
 
 
+def _compiles(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.getMessage().startswith("Compiling ")]
+
+
+def test_saving_host_arrays_and_restoring_compile_nothing_and_stacking_is_one_program(caplog):
+    """A sweep saves each seed from a host copy of its state, and a restore puts the arrays it
+    read back on the device: both are one transfer, not a compiled program per leaf shape (which
+    `jnp.asarray` of a NumPy array is: 53 of them for a TrainState); stacking the seeds' states
+    is one program. Shapes no other test uses, so no program for them is compiled already."""
+    from icarus_jax.checkpoint import from_saveable, to_saveable
+    from icarus_jax.train.step import stack_states
+
+    tree = {"a": np.arange(105, dtype=np.float32).reshape(3, 5, 7), "b": np.arange(11, dtype=np.int32),
+            "empty": np.zeros((0, 13), np.float32), "mask": np.arange(72).reshape(2, 9, 4) % 3 == 0}
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level("WARNING"):
+            items, manifest = to_saveable(tree)
+            back = from_saveable({k: np.asarray(v) for k, v in items.items()}, manifest, tree)
+            assert _compiles(caplog) == []
+            stacked = stack_states([back, tree, back])
+            assert len(_compiles(caplog)) == 1, _compiles(caplog)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    assert sorted(items) == ["leaf_00000", "leaf_00001", "leaf_00003"]  # orbax refuses the empty one
+    assert [m["shape"] for m in manifest["leaves"]] == [[3, 5, 7], [11], [0, 13], [2, 9, 4]]
+    for k, x in tree.items():
+        assert isinstance(back[k], jax.Array) and not back[k].committed  # as training's own arrays
+        assert back[k].dtype == x.dtype and stacked[k].shape == (3,) + x.shape
+        np.testing.assert_array_equal(np.asarray(back[k]), x)
+        for i in range(3):
+            np.testing.assert_array_equal(np.asarray(stacked[k][i]), x)
+
+
 # -- a real kill -9 in the middle of saving -----------------------------------------------------
 SAVER = r"""
 import sys, jax.numpy as jnp

@@ -163,6 +163,13 @@ def init_sweep_state(config: TrainConfig, env: RacingEnv, seeds: list[int], keep
 
 
 def stack_states(states: list[TrainState]) -> TrainState:
+    """`states` stacked leaf by leaf along a new leading axis, in one program (stacked one leaf
+    at a time, eagerly, they compiled a program per leaf shape: 54 for a TrainState)."""
+    return _stack_leaves(list(states))
+
+
+@jax.jit
+def _stack_leaves(states: list[TrainState]) -> TrainState:
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
 
 
