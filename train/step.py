@@ -137,7 +137,7 @@ def init_program(config: TrainConfig, env: RacingEnv, keep_traced: bool = False)
     """`init_train_state`'s program and its arguments: `unalias(program(*args))` is the state,
     and `program.out_like(*args)` its shapes before anything is compiled."""
     loaded = initial_params(config)
-    loaded = None if loaded is None else jax.tree_util.tree_map(jnp.asarray, loaded)
+    loaded = None if loaded is None else jax.device_put(loaded)  # one transfer, no program per shape
     table, train_env, optimizer = curriculum_table(config, env), batch_env(config, env), make_optimizer(config)
 
     start_stage = start_stage_index(config.start_stage, table.n_stages)
