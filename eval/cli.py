@@ -21,7 +21,7 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from icarus_jax.errors import CliError, OneLineParser, run_cli
+from icarus_jax.errors import CliError, OneLineParser, check_run_target, run_cli
 from icarus_jax.runtime import configure
 
 PROG = "python -m icarus_jax.eval"
@@ -86,8 +86,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CliError(f"--laps {args.laps}: must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:
         raise CliError(f"--max-steps {args.max_steps}: must be >= 1")
-    if args.target is not None and not os.path.exists(args.target):
-        raise CliError(f"{args.target}: no such run directory or checkpoint")
+    check_run_target(args.target)
     if args.video is not None:
         ext = os.path.splitext(args.video)[1].lower()
         if ext not in (".mp4", ".gif"):

@@ -18,7 +18,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from icarus_jax.errors import CliError, OneLineParser, run_cli
+from icarus_jax.errors import CliError, OneLineParser, check_run_target, run_cli
 from icarus_jax.runtime import configure
 
 PROG = "python -m icarus_jax.export"
@@ -53,8 +53,7 @@ def _check_args(args: argparse.Namespace) -> None:
         raise CliError("give exactly one of RUN_OR_CHECKPOINT or --pretrained")
     if args.onnx is None and args.c_dir is None:
         raise CliError("nothing to write: give --onnx FILE.onnx and/or --c DIR")
-    if args.target is not None and not os.path.exists(args.target):
-        raise CliError(f"{args.target}: no such run directory or checkpoint")
+    check_run_target(args.target)
     if args.onnx is not None:
         onnx_path = Path(args.onnx)
         if onnx_path.suffix.lower() != ".onnx":

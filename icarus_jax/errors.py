@@ -5,6 +5,7 @@ use it)."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any, Callable, NoReturn
@@ -25,6 +26,14 @@ def field_checker(obj: Any, prefix: str = "") -> Callable[[bool, str, str], None
 
 class CliError(Exception):
     """Bad command-line input or an unusable environment: reported in one line, exit status 2."""
+
+
+def check_run_target(target: str | None) -> None:
+    """Raise CliError unless `target` (a run directory or checkpoint the user named) exists. The
+    shipped policy is a flag, not a path: `pretrained` as a path says so."""
+    if target is not None and not os.path.exists(target):
+        hint = " (the policy shipped in the package: --pretrained)" if target == "pretrained" else ""
+        raise CliError(f"{target}: no such run directory or checkpoint{hint}")
 
 
 class OneLineParser(argparse.ArgumentParser):

@@ -300,6 +300,16 @@ def test_cli_bad_input_is_one_line_and_exit_2(argv, capsys):
     assert "Traceback" not in out.err
 
 
+def test_cli_pretrained_as_a_path_names_the_flag(tmp_path, monkeypatch, capsys):
+    # Training names the shipped policy `--init pretrained`; scoring takes it as a flag.
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["pretrained"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no such run directory" in err and "--pretrained" in err
+    assert cli.main(["pretrainde"]) == 2
+    assert "--pretrained" not in capsys.readouterr().err  # only that name gets the hint
+
+
 def test_cli_scores_the_scripted_pilot(pilot, tmp_path, capsys):
     # Same policy, parameter shapes and limits as the `pilot` fixture: no new compile.
     argv = ["--pilot", "scripted", "--episodes", str(PILOT_EPISODES), "--max-steps", str(PILOT_STEPS),

@@ -271,6 +271,12 @@ def _one_line_error(capsys, argv) -> str:
     return err
 
 
+def test_pretrained_as_a_path_names_the_flag(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    err = _one_line_error(capsys, ["pretrained", "--c", str(tmp_path / "c")])
+    assert "no such run directory" in err and "--pretrained" in err
+
+
 def test_folder_without_policy(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     err = _one_line_error(capsys, [str(tmp_path / "empty"), "--c", str(tmp_path / "out")])
