@@ -51,12 +51,15 @@ python3 -c "import jax, mujoco, sys; print(jax.__version__, mujoco.__version__, 
 parts=${*:-env profile train brax startup default}
 t0=$(date +%s)
 run() { local name=$1; shift; echo "=== $name $(($(date +%s) - t0)) s"; timeout "$TMO" "$@" > "$R/$name.log" 2>&1; echo "rc=$?" >> "$R/$name.log"; tail -25 "$R/$name.log"; }
+# base_tree: $BASE_TAR (`git archive -o .ab/base.tar <commit>`, carried) unpacked once into $B,
+# with this tree's benches, for the A/B parts below.
+B=${WORK:-/tmp/gpu_session}/base
+base_tree() { [ -d "$B/bench" ] || { mkdir -p "$B" && tar -xf "$BASE_TAR" -C "$B" && cp bench/*.py "$B/bench/"; } || exit 1; }
 # ab NAME CMD...: CMD (a bench, with --json added) on $BASE_TAR's code and on this tree's, in turns,
-# AB_REPEATS times each. BASE_TAR: `git archive -o .ab/base.tar <commit>`, carried; it runs from
-# its own source tree with this tree's benches.
+# AB_REPEATS times each; the base runs from its own source tree.
 ab() {
-  local name=$1 B=${WORK:-/tmp/gpu_session}/base i side dir; shift
-  [ -d "$B/bench" ] || { mkdir -p "$B" && tar -xf "$BASE_TAR" -C "$B" && cp bench/*.py "$B/bench/"; } || exit 1
+  local name=$1 i side dir; shift
+  base_tree
   for i in $(seq "${AB_REPEATS:-2}"); do for side in base new; do
     dir=$PWD; [ "$side" = base ] && dir=$B
     (cd "$dir" && TMO=${AB_TMO:-150} run "${name}_$side$i" "$@" --json "$R/${name}_$side$i.json")
@@ -72,7 +75,7 @@ for part in $parts; do case $part in
     # (the train bench's flags FLAGS, e.g. --trace,DIR)
     ab "$name" python3 -m bench.train_throughput --envs "${AB_ENVS:-8192}" --minibatches 32 --chunk 10 --repeats 7 ${flags//,/ };;
   abrun:*) name=${part#abrun:}; flags=${name#*:}; name=${name%%:*}  # one training command on $BASE_TAR's code and this tree's, in turns
-    B=${WORK:-/tmp/gpu_session}/base; [ -d "$B/bench" ] || { mkdir -p "$B" && tar -xf "$BASE_TAR" -C "$B" && cp bench/*.py "$B/bench/"; } || exit 1
+    base_tree
     for i in $(seq "${AB_REPEATS:-2}"); do for side in base new; do
       dir=$PWD; [ "$side" = base ] && dir=$B
       (cd "$dir" && TMO=${RUN_TMO:-200} run "${name}_$side$i" python3 -m icarus_jax.train --out "$R/${name}_$side$i" --no-progress ${flags//,/ })
